@@ -13,7 +13,7 @@ import numpy as np
 
 from riskmap.context import HISTORY_T, DrivingContext
 from riskmap.contract import DT, TRAJECTORY_STEPS
-from riskmap.types import NDArrayF64
+from riskmap.types import NDArrayBool, NDArrayF64
 
 FUTURE_STEPS = TRAJECTORY_STEPS
 FUTURE_T: NDArrayF64 = np.round(np.arange(1, FUTURE_STEPS + 1) * DT, 10)  # (30,)
@@ -96,20 +96,42 @@ class ConstantVelocityConfig:
 def constant_velocity(ctx: DrivingContext, cfg: ConstantVelocityConfig | None = None) -> Prediction:
     """One-mode Gaussian prediction: each agent keeps its last observed velocity.
 
+    The context form of :func:`constant_velocity_from_states` (see there).
+
+    Returns:
+        Prediction with M = 1 (N, 1, 30, ...).
+    """
+    return constant_velocity_from_states(
+        ctx.agent_current, HISTORY_T[ctx.agent_last_index], ctx.agent_mask.any(axis=1), cfg
+    )
+
+
+def constant_velocity_from_states(
+    current: NDArrayF64,
+    tau: NDArrayF64,
+    has: NDArrayBool,
+    cfg: ConstantVelocityConfig | None = None,
+) -> Prediction:
+    """One-mode Gaussian prediction from each agent's last observed state.
+
     The last valid history step (time tau <= 0) is propagated to every future time t, so the
     horizon since the observation is t - tau; sigma grows linearly with it, aligned with the
     direction of motion (the agent's yaw when slower than 0.5 m/s). Agents without any valid
     step get a far-away, tiny Gaussian (they cannot be predicted and must not cause risk).
 
+    Args:
+        current: (N, 5) [x, y, yaw, vx, vy] of the last valid step, m, rad, m/s (ego frame).
+        tau: (N,) time of that step, s (<= 0).
+        has: (N,) bool, the agent has a valid step at all.
+
     Returns:
         Prediction with M = 1 (N, 1, 30, ...).
     """
     cfg = cfg or ConstantVelocityConfig()
-    n = ctx.num_agents
-    has = ctx.agent_mask.any(axis=1)
-    st = ctx.agent_current  # (N, 5)
-    tau = HISTORY_T[ctx.agent_last_index]  # (N,)
-    h = FUTURE_T[None, :] - tau[:, None]  # (N, 30)
+    st = np.asarray(current, dtype=np.float64)
+    has = np.asarray(has, dtype=bool)
+    n = st.shape[0]
+    h = FUTURE_T[None, :] - np.asarray(tau, dtype=np.float64)[:, None]  # (N, 30)
     mu = st[:, None, 0:2] + st[:, None, 3:5] * h[..., None]
     speed = np.hypot(st[:, 3], st[:, 4])
     ang = np.where(speed > 0.5, np.arctan2(st[:, 4], st[:, 3]), st[:, 2])
