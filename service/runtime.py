@@ -1,8 +1,8 @@
 """The planning runtime of one worker: the model, the sample-rate estimate and the plan pipeline.
 
 The model is loaded once at start-up (:func:`load_model`) and warmed up with a few real plans of
-a synthetic scene before ``/readyz`` says ready. Today the model is the hand-set cost with the
-constant-velocity predictor (:class:`HandsetModel`). A learned model plugs in as an ONNX folder:
+a synthetic scene before ``/readyz`` says ready. Without a manifest the model is the hand-set cost
+with the constant-velocity predictor (:class:`HandsetModel`). A learned model is an ONNX folder:
 ``settings.model_dir/manifest.json`` lists its files with their sha256 (verified at start-up; a
 mismatch refuses to start) and names a ``format`` whose adapter (:func:`register_adapter`) turns
 a :class:`~riskmap.context.DrivingContext` into the sessions' inputs and their outputs into a
@@ -243,6 +243,8 @@ class OnnxModel:
 
     def __init__(self, model_dir: Path, manifest: Manifest, threads: int) -> None:
         paths = verify_files(model_dir, manifest)
+        import service.adapters  # noqa: F401  (registers the built-in formats)
+
         factory = ADAPTERS.get(manifest.format)
         if factory is None:
             known = ", ".join(sorted(ADAPTERS)) or "none yet"
@@ -283,7 +285,12 @@ class OnnxModel:
             **self.ref,
             "kind": self.kind,
             "format": self.manifest.format,
-            "note": "learned model loaded from the manifest; every file's sha256 was verified",
+            "predictor": f"onnx ({self.manifest.entry})",
+            "cost": describe_params(default_params()),
+            "note": (
+                "learned predictor loaded from the manifest (every file's sha256 verified); "
+                "the cost is the hand-set one until the risk heads are exported"
+            ),
             "model_dir": str(self.model_dir),
             "threads": self.threads,
             "manifest": self.manifest.raw,
