@@ -63,6 +63,10 @@ class Lattice:
         route_index: (S,) which reference line; d_end (S,) m; v_end (S,) m/s (0 for stops);
         stop_time: (S,) s (NaN for speed profiles).
         feasible: (S,) bool, curvature and acceleration limits respected.
+        excess: (S,) largest relative excess over the curvature / acceleration / lateral
+            acceleration limits (<= 0 within all of them; 0.2 = 20 % over one of them; inf
+            where the sample reverses or its heading leaves the line's by more than the limit).
+            ``feasible == (excess <= 0)``.
         grid: (n_d, n_long), the per-line grid: sample ``(r * n_d + i) * n_long + j`` has
             lateral profile i and longitudinal profile j on line r.
     """
@@ -80,6 +84,7 @@ class Lattice:
     v_end: NDArrayF64
     stop_time: NDArrayF64
     feasible: NDArrayBool
+    excess: NDArrayF64
     grid: tuple[int, int] = (0, 0)
 
     @property
@@ -259,6 +264,12 @@ def sample_lattice(
     a0 = float(np.clip(ctx.ego_accel, cfg.min_accel, cfg.max_accel))
     if v0 < 1.0:
         a0 = max(a0, 0.0)  # a stopped car does not roll backwards
+    # A limit the vehicle already exceeds now (a fast turn) is relaxed to 110 % of the present
+    # value: the samples must be allowed to continue the manoeuvre while others ease it, or a
+    # car in a turn would have no feasible sample at all.
+    lat_now = abs(v0 * ctx.ego_yaw_rate)
+    max_lat = max(cfg.max_lateral_accel, 1.1 * lat_now)
+    max_curv = max(cfg.max_curvature, 1.1 * abs(ctx.ego_yaw_rate) / v0 if v0 > 1.0 else 0.0)
     n_d, n_long = grid_sizes(num_samples, len(ctx.routes), cfg)
     n_stop = len(cfg.stop_times)
     n_speed = n_long - n_stop
@@ -301,20 +312,32 @@ def sample_lattice(
         jerk[:, 1:] = np.diff(a, axis=1) / DT
         jerk[:, 0] = jerk[:, 1]
         moving = v[:, 1:] > 1.0
-        feasible = (
-            np.all(~moving | (np.abs(curv[:, 1:]) <= cfg.max_curvature), axis=1)
-            & np.all((a[:, 1:] <= cfg.max_accel) & (a[:, 1:] >= cfg.min_accel), axis=1)
-            & np.all(v[:, 1:] ** 2 * np.abs(curv[:, 1:]) <= cfg.max_lateral_accel, axis=1)
-            & np.all(ss_d[:, 1:] >= -0.2, axis=1)
-            & np.all(
-                (v[:, 1:] < 0.01)
-                | (
-                    np.abs(wrap_angle(yaw[:, 1:] - ref.interpolate(ss[:, 1:])[2]))
-                    <= cfg.max_heading_dev
+        # the largest relative excess over the kinematic limits (<= 0: within all of them)
+        excess = (
+            np.max(
+                np.stack(
+                    (
+                        np.where(moving, np.abs(curv[:, 1:]) / max_curv, 0.0),
+                        a[:, 1:] / cfg.max_accel,
+                        a[:, 1:] / cfg.min_accel,
+                        v[:, 1:] ** 2 * np.abs(curv[:, 1:]) / max_lat,
+                    ),
+                    axis=-1,
                 ),
-                axis=1,
+                axis=(1, 2),
             )
+            - 1.0
         )
+        direction_ok = np.all(ss_d[:, 1:] >= -0.2, axis=1) & np.all(
+            (v[:, 1:] < 0.01)
+            | (
+                np.abs(wrap_angle(yaw[:, 1:] - ref.interpolate(ss[:, 1:])[2]))
+                <= cfg.max_heading_dev
+            ),
+            axis=1,
+        )
+        excess = np.where(direction_ok, excess, np.inf)  # reversing / crabbing: never
+        feasible = excess <= 0.0
         count = n_d * n_long
         parts["xy"].append(xy)
         parts["yaw"].append(yaw)
@@ -329,4 +352,51 @@ def sample_lattice(
         parts["v_end"].append(np.tile(v_end, n_d))
         parts["stop_time"].append(np.tile(stop_time, n_d))
         parts["feasible"].append(feasible)
+        parts["excess"].append(excess)
     return Lattice(**{k: np.concatenate(v, axis=0) for k, v in parts.items()}, grid=(n_d, n_long))
+
+
+def trajectory_lattice(ctx: DrivingContext, future: NDArrayF64) -> Lattice:
+    """A given trajectory (e.g. the logged demonstration) as a one-sample :class:`Lattice`.
+
+    So the demonstration is measured by exactly the code that measures the samples
+    (:func:`riskmap.measurements.measure`). Point 0 is the ego at t = 0 (origin, yaw 0, the
+    context's speed and acceleration); speed and acceleration of the later points come from the
+    given velocities and their finite differences, curvature from the yaw rate over the speed
+    (0 below 1 m/s), Frenet coordinates from the projection onto the first route line.
+
+    Args:
+        future: (30, 5) [x, y, yaw, vx, vy] at t = 0.1 ... 3.0 s, ego frame (m, rad, m/s).
+
+    Returns:
+        Lattice with S = 1 (arrays (1, 31, ...)), ``route_index`` 0, feasible True.
+    """
+    f = np.asarray(future, dtype=np.float64)
+    if f.shape != (STEPS, 5) or not np.isfinite(f).all():
+        raise ValueError(f"future must be a finite ({STEPS}, 5) array; got {f.shape}")
+    xy = np.vstack((np.zeros((1, 2)), f[:, :2]))
+    yaw = np.unwrap(np.concatenate(([0.0], f[:, 2])))
+    v = np.concatenate(([ctx.ego_speed], np.hypot(f[:, 3], f[:, 4])))
+    a = np.gradient(v, DT)
+    a[0] = ctx.ego_accel
+    yaw_rate = np.gradient(yaw, DT)
+    curvature = np.where(v > 1.0, yaw_rate / np.maximum(v, 1e-6), 0.0)
+    s, d = ctx.routes[0].project_brute(xy)
+    one = lambda x: np.asarray(x, dtype=np.float64)[None]  # noqa: E731
+    return Lattice(
+        xy=xy[None],
+        yaw=one(yaw),
+        v=one(v),
+        a=one(a),
+        curvature=one(curvature),
+        jerk=one(np.gradient(a, DT)),
+        s=one(s),
+        d=one(d),
+        route_index=np.zeros(1, dtype=np.int64),
+        d_end=one(d[-1:]).reshape(1),
+        v_end=one(v[-1:]).reshape(1),
+        stop_time=np.full(1, np.nan),
+        feasible=np.ones(1, dtype=bool),
+        excess=np.zeros(1),
+        grid=(1, 1),
+    )

@@ -340,15 +340,22 @@ def ctx_agent_yaw(ctx: DrivingContext) -> NDArrayF64:
 
 
 # --------------------------------------------------------------------------------------------
-def measure(ctx: DrivingContext, lat: Lattice, pred: Prediction) -> Measurements:
-    """All raw measurements of a lattice (points t = 0.1 ... 3.0)."""
+def measure(
+    ctx: DrivingContext, lat: Lattice, pred: Prediction, evaluate: NDArrayBool | None = None
+) -> Measurements:
+    """All raw measurements of a lattice (points t = 0.1 ... 3.0).
+
+    ``evaluate`` (S,) bool: the samples whose obstacle distance and collision probability are
+    computed (default: the feasible ones; the others read ``D_SDF_MAX`` and 0).
+    """
     xy, yaw = lat.xy[:, 1:], lat.yaw[:, 1:]
+    skip = ~(lat.feasible if evaluate is None else np.asarray(evaluate, dtype=bool))
     d_tl, crosses = light_distance(ctx, xy, yaw, lat.v[:, 1:])
     return Measurements(
         d_ref=reference_distance(ctx, lat),
-        d_sdf=obstacle_distance(ctx, xy, yaw, skip=~lat.feasible),
+        d_sdf=obstacle_distance(ctx, xy, yaw, skip=skip),
         d_tl=d_tl,
-        p_col=collision_probability(ctx, pred, lat, skip=~lat.feasible),
+        p_col=collision_probability(ctx, pred, lat, skip=skip),
         accel=lat.a[:, 1:],
         yaw_rate=lat.v[:, 1:] * lat.curvature[:, 1:],
         speed=lat.v[:, 1:],

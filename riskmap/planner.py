@@ -34,6 +34,7 @@ from riskmap.types import NDArrayBool, NDArrayF64
 
 P_COL_MAX = 0.5  # samples whose collision probability exceeds this at any step are excluded
 FALLBACK_DECEL = 3.0  # m/s^2, comfortable stop
+MAX_EXCESS = 0.5  # a sample over a kinematic limit by more than 50 % is never chosen
 
 
 @dataclass
@@ -77,6 +78,18 @@ def hard_constraints(lat: Lattice, m: Measurements) -> tuple[NDArrayBool, dict[s
     for r in reasons.values():
         bad |= r
     return ~bad, {k: int(v.sum()) for k, v in reasons.items()}
+
+
+def safe_but_infeasible(lat: Lattice, m: Measurements) -> NDArrayBool:
+    """(S,) samples that fail only the kinematic limits (0 < ``lat.excess`` < inf) and pass
+    every safety constraint (static obstacles, red lights, collision)."""
+    return (
+        (lat.excess > 0.0)
+        & np.isfinite(lat.excess)
+        & ~np.any(m.d_sdf < 0.0, axis=1)
+        & ~m.crosses_red
+        & ~np.any(m.p_col > P_COL_MAX, axis=1)
+    )
 
 
 def stopping_trajectory(ctx: DrivingContext) -> NDArrayF64:
@@ -133,6 +146,25 @@ def plan(
         exclusions["non_finite"] = int(bad.sum())
         valid &= ~bad
     warnings: list[str] = []
+    if not np.any(valid):
+        # Nothing within the kinematic limits (e.g. a fast turn on a coarse centreline): rather
+        # than brake, take the sample that exceeds them least, among those that pass every
+        # safety constraint (obstacles, lights, collision, heading) and stay within
+        # ``MAX_EXCESS``.
+        near = (lat.excess > 0.0) & (lat.excess <= MAX_EXCESS)
+        if np.any(near):  # measure them (infeasible samples are not measured by default)
+            m2 = measure(ctx, lat, pred, evaluate=near)
+            m.d_sdf[near], m.p_col[near] = m2.d_sdf[near], m2.p_col[near]
+            costs = evaluate_cost(m, params, v_target)
+            bad = ~np.isfinite(costs.cost)
+        soft = near & safe_but_infeasible(lat, m) & ~bad
+        if np.any(soft):
+            least = float(lat.excess[soft].min())
+            valid = soft & (lat.excess <= least + 0.05)
+            warnings.append(
+                f"no sample within the kinematic limits: chose among the least-exceeding ones "
+                f"({100 * least:.0f} % over a limit)"
+            )
     if np.any(valid):
         idx = int(np.argmin(np.where(valid, costs.cost, np.inf)))  # valid costs are finite
         traj = np.column_stack(

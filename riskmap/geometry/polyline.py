@@ -41,6 +41,57 @@ def resample_polyline(points: NDArrayF64, num: int) -> NDArrayF64:
     return np.stack((np.interp(q, s, points[:, 0]), np.interp(q, s, points[:, 1])), axis=-1)
 
 
+FILLET_RADIUS = 10.0  # m, corners of a raw centreline are rounded to this radius where room allows
+FILLET_POINTS = 9  # points per rounded corner
+
+
+def round_corners(
+    points: NDArrayF64, radius: float = FILLET_RADIUS, num: int = FILLET_POINTS
+) -> NDArrayF64:
+    """Replace every interior vertex of a polyline by a circular arc (a fillet).
+
+    A centreline from a map is often coarse where it turns (a junction's internal lane can be a
+    few points with a 60 degree corner): followed literally its curvature is unbounded and no
+    vehicle could track it. Each vertex with deflection theta becomes an arc tangent to both
+    segments, of radius ``radius`` where the segments are long enough, else of the radius whose
+    tangent points lie at half the shorter segment (tangent length ``min(radius * tan(theta /
+    2), len_in / 2, len_out / 2)``). Straight stretches stay exactly where they are; densely
+    sampled curves (small deflections) move by millimetres.
+
+    Args:
+        points: (P, 2) polyline without consecutive duplicates, metres.
+
+    Returns:
+        (P', 2) with the first and last points unchanged.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 3:
+        return pts
+    seg = np.diff(pts, axis=0)
+    length = np.linalg.norm(seg, axis=1)
+    u = seg / np.maximum(length, 1e-12)[:, None]
+    u_in, u_out = u[:-1], u[1:]  # (V, 2) at the V interior vertices
+    cross = u_in[:, 0] * u_out[:, 1] - u_in[:, 1] * u_out[:, 0]
+    dot = np.einsum("ij,ij->i", u_in, u_out)
+    theta = np.arctan2(np.abs(cross), dot)  # deflection in [0, pi]
+    theta = np.minimum(theta, np.pi - 1e-3)
+    tan_half = np.tan(theta / 2.0)
+    c = np.minimum.reduce((radius * tan_half, length[:-1] / 2.0, length[1:] / 2.0))
+    r = c / np.maximum(tan_half, 1e-12)  # (V,) the arc's radius
+    side = np.where(cross >= 0, 1.0, -1.0)  # left turn: the centre lies to the left
+    vertex = pts[1:-1]
+    p_in = vertex - c[:, None] * u_in
+    normal_in = np.stack((-u_in[:, 1], u_in[:, 0]), axis=-1) * side[:, None]
+    centre = p_in + r[:, None] * normal_in
+    start = np.arctan2(p_in[:, 1] - centre[:, 1], p_in[:, 0] - centre[:, 0])
+    frac = np.linspace(0.0, 1.0, num)
+    ang = start[:, None] + side[:, None] * theta[:, None] * frac[None, :]  # (V, num)
+    arc = centre[:, None, :] + r[:, None, None] * np.stack((np.cos(ang), np.sin(ang)), axis=-1)
+    straight = (theta < 1e-6)[:, None, None]  # collinear: the arc degenerates to the vertex
+    arc = np.where(straight, vertex[:, None, :], arc)
+    return dedupe_points(np.concatenate((pts[:1], arc.reshape(-1, 2), pts[-1:])))
+
+
 def _smooth(values: NDArrayF64, window: int) -> NDArrayF64:
     """Centred moving average (P,) with edge padding; ``window`` odd."""
     if window <= 1 or len(values) < 3:
@@ -54,6 +105,9 @@ def _smooth(values: NDArrayF64, window: int) -> NDArrayF64:
 @dataclass(frozen=True)
 class ReferenceLine:
     """A centreline resampled at uniform arc-length spacing, with heading and curvature.
+
+    Built from a raw polyline by :func:`round_corners` (coarse corners become arcs of up to
+    ``FILLET_RADIUS``), resampling and a ~2 m smoothing of the heading.
 
     Attributes:
         xy: (P, 2) points, metres.
@@ -76,6 +130,7 @@ class ReferenceLine:
         pts = dedupe_points(points)
         if len(pts) < 2:
             raise ValueError("a reference line needs at least 2 distinct points")
+        pts = round_corners(pts)
         s = arc_length(pts)
         n = max(int(np.ceil(s[-1] / spacing)) + 1, 2)
         q = np.linspace(0.0, s[-1], n)

@@ -143,3 +143,51 @@ def test_curved_reference_line_cartesian_state() -> None:
     np.testing.assert_allclose(lat.curvature[i, 5:-5], 1 / radius, rtol=0.1)
     assert lat.feasible[i]
     assert pytest.approx(T_GRID[-1]) == HORIZON_S
+
+
+def test_round_corners_fillets_a_coarse_corner_and_keeps_straights() -> None:
+    from riskmap.geometry.polyline import ReferenceLine, round_corners
+
+    corner = np.array([[0.0, 0.0], [50.0, 0.0], [50.0, 50.0]])
+    out = round_corners(corner)
+    assert np.allclose(out[0], corner[0]) and np.allclose(out[-1], corner[-1])
+    # the arc of radius 10 m starts 10 m before the corner: the straight before it is unchanged
+    straight = out[out[:, 0] <= 40.0 + 1e-9]
+    assert np.allclose(straight[:, 1], 0.0)
+    # every arc point lies 10 m from the fillet's centre (40, 10)
+    arc = out[(out[:, 0] > 40.0) & (out[:, 1] < 10.0)]
+    assert np.allclose(np.hypot(arc[:, 0] - 40.0, arc[:, 1] - 10.0), 10.0, atol=1e-9)
+    ref = ReferenceLine.from_points(corner)
+    assert np.abs(ref.curvature).max() == pytest.approx(0.1, abs=0.01)
+    # a dense circle (many small deflections) stays where it is (< 1 cm)
+    th = np.linspace(0.0, np.pi / 2, 80)
+    circle = np.stack((20 * np.cos(th), 20 * np.sin(th)), axis=-1)
+    rc = round_corners(circle)
+    assert np.abs(np.hypot(rc[:, 0], rc[:, 1]) - 20.0).max() < 0.01
+    # short segments limit the radius: tangent points never pass a segment's midpoint
+    zig = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [4.0, 2.0]])
+    rz = round_corners(zig)
+    assert np.all(np.diff(rz[:, 0]) >= -1e-9) and np.all(np.diff(rz[:, 1]) >= -1e-9)
+
+
+def test_a_fast_turn_keeps_feasible_samples() -> None:
+    """An ego already turning beyond the comfort limit of lateral acceleration (7 m/s^2 at
+    10 m/s on a 14 m radius) keeps samples that continue or ease the turn."""
+    R, v = 14.0, 10.0
+    th = np.linspace(-0.6, 1.4, 60)
+    centre = np.array([0.0, R])
+    arc = centre + R * np.stack((np.sin(th), -np.cos(th)), axis=-1)
+    t = np.round(np.arange(-15, 1) * 0.1, 10)
+    ang = v * t / R
+    rows = [[float(tt), R * np.sin(a), R - R * np.cos(a), a, v * np.cos(a), v * np.sin(a)]
+            for tt, a in zip(t, ang, strict=True)]  # fmt: skip
+    doc = {
+        "ego": {"length": 4.8, "width": 2.0, "states": rows},
+        "agents": [],
+        "map": {"route": [{"id": "r", "centerline": arc.tolist(), "speed_limit": 13.9}]},
+    }
+    ctx = DrivingContext.from_request(doc)
+    assert abs(ctx.ego_speed * ctx.ego_yaw_rate) > LatticeConfig().max_lateral_accel
+    lat = sample_lattice(ctx, 100)
+    assert lat.feasible.any()
+    assert np.all(lat.feasible == (lat.excess <= 0))

@@ -111,6 +111,7 @@ def _pose_lattice(xy: np.ndarray, yaw: np.ndarray) -> Lattice:
         v_end=np.zeros(S),
         stop_time=np.full(S, np.nan),
         feasible=np.ones(S, dtype=bool),
+        excess=np.zeros(S),
         grid=(S, 1),
     )
 
