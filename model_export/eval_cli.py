@@ -26,11 +26,39 @@ def _parser() -> argparse.ArgumentParser:
     pr.add_argument("--batch-size", type=int, default=256)
     pr.add_argument("--max-windows", type=int, default=None, help="cap per dataset (even spread)")
     pr.add_argument("--no-progress", action="store_true")
+    pl = sub.add_parser("planner", help="open-loop planner metrics on a cost-data split")
+    pl.add_argument("--data", default="data/cost", help="riskmap-train cost-data output")
+    pl.add_argument("--split", default="test")
+    pl.add_argument("--riskmap", default="runs/cost/best.pt", help="learned risk heads")
+    pl.add_argument("--bc", default=None, help="behaviour-cloning checkpoint (bc.pt)")
+    pl.add_argument("--out", default="runs/eval/planner_eval.json")
+    tb = sub.add_parser("tables", help="train the variants, evaluate, write the paper's tables")
+    tb.add_argument("--config", default="model_export/configs/cost.json")
+    tb.add_argument("--runs", default="runs/tables")
+    tb.add_argument(
+        "--samples",
+        action="append",
+        default=[],
+        metavar="N=DIR",
+        help="a cost-data dir whose test split has N samples per window",
+    )
+    tb.add_argument(
+        "--real",
+        action="append",
+        default=[],
+        metavar="NAME=DIR",
+        help="a cost-data dir of real logs (test split)",
+    )
+    tb.add_argument("--doc", default="docs/results.md")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "planner":
+        return _planner(args)
+    if args.command == "tables":
+        return _tables(args, argv)
     from model_export.evaluate_predictor import DatasetSpec, evaluate_datasets, format_table
 
     try:
@@ -48,6 +76,45 @@ def main(argv: Sequence[str] | None = None) -> int:
     )  # fmt: skip
     print(format_table(doc))
     print(f"riskmap-eval: wrote {args.out}/predictor_eval.json and .csv ({doc['wall_time_s']} s)")
+    return 0
+
+
+def _planner(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from model_export.evaluate_planner import METRIC_KEYS, evaluate_methods
+
+    methods = {"constant_velocity": ("constant_velocity", None), "handset": ("handset", None)}
+    if args.bc:
+        methods["bc"] = ("bc", args.bc)
+    if args.riskmap and Path(args.riskmap).exists():
+        methods["riskmap"] = ("riskmap", args.riskmap)
+    res = evaluate_methods(args.data, args.split, methods)
+    print(f"{'method':<20}" + "".join(f"{k:>14}" for k in METRIC_KEYS))
+    for name, m in res.items():
+        print(f"{name:<20}" + "".join(f"{m[k]:>14.4f}" for k in METRIC_KEYS))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+    print(f"riskmap-eval: wrote {args.out}")
+    return 0
+
+
+def _tables(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
+    import json
+    import shlex
+    from pathlib import Path
+
+    from model_export.evaluate_planner import run_tables, tables_markdown, write_results_section
+
+    base = json.loads(Path(args.config).read_text(encoding="utf-8"))
+    samples = {int(k): v for k, v in (t.split("=", 1) for t in args.samples)}
+    real = dict(t.split("=", 1) for t in args.real)
+    doc = run_tables(base, args.runs, samples, real, f"{args.runs}/tables.json")
+    command = "riskmap-eval " + shlex.join(list(argv) if argv is not None else sys.argv[1:])
+    md = tables_markdown(doc, command)
+    write_results_section(md, args.doc)
+    print(md)
     return 0
 
 

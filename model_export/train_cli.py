@@ -3,6 +3,10 @@
 ``riskmap-train predictor --config FILE [--out DIR] [--resume] [--max-steps N] [--epochs N]``
 trains :class:`model_export.networks.Predictor` (:mod:`model_export.train_predictor`). The same
 command runs data-parallel under ``torchrun --nproc_per_node=W -m model_export.train_cli ...``.
+
+Stage 2: ``riskmap-train cost-data --config FILE`` precomputes lattice samples and measurements
+(:mod:`model_export.cost_data`), ``riskmap-train cost --config FILE`` trains the risk heads
+(:mod:`model_export.train_cost`), ``riskmap-train bc`` the behaviour-cloning baseline.
 """
 
 from __future__ import annotations
@@ -24,11 +28,49 @@ def _parser() -> argparse.ArgumentParser:
     pr.add_argument("--max-steps", type=int, default=None, help="stop after N steps in all")
     pr.add_argument("--epochs", type=int, default=None, help="override the config's epochs")
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cd = sub.add_parser("cost-data", help="lattice samples + measurements for stage 2")
+    cd.add_argument("--config", required=True, help="JSON config (model_export/configs/)")
+    co = sub.add_parser("cost", help="train the risk heads by imitation (stage 2)")
+    co.add_argument("--config", required=True, help="JSON config (model_export/configs/)")
+    co.add_argument("--out", default=None, help="output directory (default: the config's)")
+    co.add_argument("--no-progress", action="store_true")
+    bc = sub.add_parser("bc", help="train the behaviour-cloning baseline")
+    bc.add_argument("--data", default="data/cost")
+    bc.add_argument("--out", default="runs/bc")
+    bc.add_argument("--epochs", type=int, default=40)
     return p
+
+
+def _json(path: str) -> dict:
+    from pathlib import Path
+
+    return json.loads(Path(path).read_text(encoding="utf-8"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "cost-data":
+        from model_export.cost_data import CostDataConfig, build_cost_data
+
+        manifest = build_cost_data(CostDataConfig(**_json(args.config)))
+        print(json.dumps({"splits": manifest["splits"], "wall_time_s": manifest["wall_time_s"]}))
+        return 0
+    if args.command == "cost":
+        from model_export.train_cost import cost_config_from_dict, train_cost
+
+        data = _json(args.config)
+        if args.out:
+            data["out_dir"] = args.out
+        if args.no_progress:
+            data["progress"] = False
+        summary = train_cost(cost_config_from_dict(data))
+        print(json.dumps({k: summary[k] for k in ("best_val_ade", "best_epoch", "wall_time_s")}))
+        return 0
+    if args.command == "bc":
+        from model_export.train_cost import train_bc
+
+        print(json.dumps(train_bc(args.data, args.out, args.epochs)))
+        return 0
     from model_export.train_predictor import ConfigError, load_config, train
 
     overrides = {"max_steps": args.max_steps, "epochs": args.epochs, "out_dir": args.out}

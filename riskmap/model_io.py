@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from riskmap.context import DrivingContext
+from riskmap.cost import CostParams
 from riskmap.features import FeatureSpec, featurize
 from riskmap.prediction import Prediction, constant_velocity
 
@@ -109,3 +110,34 @@ def prediction_from_outputs(
     out.probs[idx] = probs / probs.sum(axis=1, keepdims=True)
     out.check()
     return out
+
+
+def cost_params_from_outputs(outputs: dict[str, Any], form: str = "risk") -> CostParams:
+    """:class:`~riskmap.cost.CostParams` of one context from the risk heads' outputs.
+
+    Args:
+        outputs: ``beta`` / ``lam`` (1, 3, 30) or (3, 30), ``w_col`` (1, 30), ``w_smooth``
+            (1, 2), ``w_d`` (1,), ``v_bar`` (1, 30) m/s (a leading batch axis of 1 is dropped).
+        form: ``"risk"`` or ``"linear"``.
+
+    Raises:
+        ValueError: non-finite parameters or wrong shapes.
+    """
+
+    def arr(key: str, shape: tuple[int, ...]) -> np.ndarray:
+        a = np.asarray(outputs[key], dtype=np.float64)
+        if a.shape[:1] == (1,) and a.shape[1:] == shape:
+            a = a[0]
+        if a.shape != shape or not np.isfinite(a).all():
+            raise ValueError(f"risk head output {key} must be finite with shape {shape}")
+        return a
+
+    return CostParams(
+        beta=arr("beta", (3, 30)),
+        lam=arr("lam", (3, 30)),
+        w_col=arr("w_col", (30,)),
+        w_smooth=arr("w_smooth", (2,)),
+        w_d=float(np.asarray(outputs["w_d"], dtype=np.float64).reshape(-1)[0]),
+        v_target=arr("v_bar", (30,)),
+        form=form,
+    )

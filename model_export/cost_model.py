@@ -1,0 +1,208 @@
+"""Stage 2 (paper III-D to III-F): risk-parameter heads, the cost in torch, the imitation losses.
+
+:class:`RiskHeads` maps the stage-1 context feature (B, D) and the ego state [speed, route
+speed limit] (B, 2) to the cost parameters of :class:`riskmap.cost.CostParams`: ``beta`` and
+``lam`` (B, 3, 30) per distance channel (reference lane, static obstacle, traffic light),
+``w_col`` (B, 30), ``w_smooth`` (B, 2), ``w_d`` (B,) and the target speed ``v_bar`` (B, 30) from a
+shallow decoder. ``time_varying=False`` gives one value per channel broadcast over the 30 steps
+(the paper's "constant" rows); ``form="linear"`` is the LN ablation (``beta * d + lam``). At
+initialisation every head outputs the hand-set parameters (``riskmap.cost.default_params``) and
+``v_bar`` = the current speed, so training starts from the hand-set planner.
+
+:func:`torch_cost` is :func:`riskmap.cost.evaluate_cost` in torch, term for term (a parity test
+holds them within 1e-5 relative). :func:`imitation_losses` are the paper's terms: the demo's cost,
+``L_sel = CE(softmin(C_samples), softmin(||S - T_demo||))``, ``L_l2`` (the nearest sample's cost
+against the demo's), ``L_con = 1 / Var(C)``, ``L_v``; each can be switched off.
+
+Measurement layout (:data:`model_export.cost_measure.MEAS_KEYS`): (..., 30, 7)
+[d_ref, d_sdf, d_tl, p_col, accel, yaw_rate, speed].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional
+
+from riskmap.cost import default_params
+
+STEPS = 30
+EXP_CLAMP = 50.0  # as riskmap.cost: exp(min(lambda * d, 50))
+LOSS_TERMS = ("demo", "sel", "l2", "con", "v")
+
+
+def _inv_softplus(x: float) -> float:
+    return math.log(math.expm1(x))
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """Architecture of the risk heads and the form of the cost."""
+
+    context_dim: int = 192
+    hidden: int = 128
+    time_varying: bool = True
+    form: str = "risk"  # "risk" (beta * exp(lambda * d)) or "linear" (beta * d + lambda)
+
+    def __post_init__(self) -> None:
+        if self.form not in ("risk", "linear"):
+            raise ValueError(f"form must be 'risk' or 'linear', not {self.form!r}")
+
+
+class RiskHeads(nn.Module):
+    """Cost parameters from the context feature (module docstring)."""
+
+    def __init__(self, cfg: HeadConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or HeadConfig()
+        n = STEPS if cfg.time_varying else 1
+        self.n = n
+        self.trunk = nn.Sequential(
+            nn.Linear(cfg.context_dim + 2, cfg.hidden), nn.ReLU(),
+            nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(),
+        )  # fmt: skip
+        # one linear layer per group; zero weights + bias = the hand-set values at init
+        self.beta = nn.Linear(cfg.hidden, 3 * n)
+        self.lam = nn.Linear(cfg.hidden, 3 * n)
+        self.w_col = nn.Linear(cfg.hidden, n)
+        self.w_smooth = nn.Linear(cfg.hidden, 2)
+        self.w_d = nn.Linear(cfg.hidden, 1)
+        self.v_bar = nn.Sequential(nn.Linear(cfg.hidden, 64), nn.ReLU(), nn.Linear(64, STEPS))
+        d = default_params()
+        if cfg.form == "linear":  # start flat: risk = 0 * d + 0 (the data decides)
+            beta0, lam0 = [0.1, -0.1, -0.1], [0.0, 0.0, 0.0]
+        else:
+            beta0, lam0 = d.beta.tolist(), d.lam.tolist()
+        init = {
+            self.beta: [_inv_softplus(b) for b in beta0] if cfg.form == "risk" else beta0,
+            self.lam: lam0,
+            self.w_col: [_inv_softplus(float(d.w_col))],
+            self.w_smooth: [_inv_softplus(w) for w in d.w_smooth.tolist()],
+            self.w_d: [_inv_softplus(d.w_d)],
+        }
+        for layer, values in init.items():
+            nn.init.zeros_(layer.weight)
+            per = torch.tensor(values, dtype=torch.float32)
+            reps = layer.out_features // per.numel()
+            layer.bias.data = per.repeat_interleave(reps)
+        nn.init.zeros_(self.v_bar[-1].weight)
+        nn.init.zeros_(self.v_bar[-1].bias)
+
+    def forward(self, context: Tensor, state: Tensor) -> dict[str, Tensor]:
+        """``context`` (B, D), ``state`` (B, 2) [speed, speed limit] m/s -> parameters.
+
+        Returns ``beta`` / ``lam`` (B, 3, 30), ``w_col`` (B, 30), ``w_smooth`` (B, 2),
+        ``w_d`` (B,), ``v_bar`` (B, 30) m/s.
+        """
+        B = context.shape[0]
+        x = torch.cat((context, state / torch.tensor([15.0, 20.0])), dim=-1)
+        h = self.trunk(x)
+        beta = self.beta(h).reshape(B, 3, self.n)
+        if self.cfg.form == "risk":
+            beta = functional.softplus(beta)
+        lam = self.lam(h).reshape(B, 3, self.n)
+        w_col = functional.softplus(self.w_col(h)).reshape(B, self.n)
+        return {
+            "beta": beta.expand(B, 3, STEPS),
+            "lam": lam.expand(B, 3, STEPS),
+            "w_col": w_col.expand(B, STEPS),
+            "w_smooth": functional.softplus(self.w_smooth(h)),
+            "w_d": functional.softplus(self.w_d(h))[:, 0],
+            "v_bar": functional.softplus(state[:, :1] + self.v_bar(h)),
+        }
+
+
+def torch_cost(meas: Tensor, params: dict[str, Tensor], form: str = "risk") -> dict[str, Tensor]:
+    """:func:`riskmap.cost.evaluate_cost` in torch.
+
+    Args:
+        meas: (B, S, 30, 7) measurements (module docstring).
+        params: :class:`RiskHeads` outputs (``v_bar`` the target speed per step).
+
+    Returns:
+        ``cost``, ``risk``, ``smooth``, ``speed`` (B, S); ``components`` (B, S, 4).
+    """
+    d = meas[..., 0:3]  # (B, S, T, 3)
+    beta = params["beta"].transpose(1, 2)[:, None]  # (B, 1, T, 3)
+    lam = params["lam"].transpose(1, 2)[:, None]
+    if form == "linear":
+        ch = beta * d + lam
+    else:
+        ch = beta * torch.exp(torch.clamp(lam * d, max=EXP_CLAMP))
+    col = params["w_col"][:, None, :] * meas[..., 3]
+    channel = torch.cat((ch, col[..., None]), dim=-1)  # (B, S, T, 4)
+    risk = channel.sum(-1).mean(-1)
+    w = params["w_smooth"]
+    smooth = w[:, 0:1] * (meas[..., 4] ** 2).mean(-1) + w[:, 1:2] * (meas[..., 5] ** 2).mean(-1)
+    speed = params["w_d"][:, None] * (params["v_bar"][:, None, :] - meas[..., 6]).abs().mean(-1)
+    return {
+        "cost": risk + smooth + speed,
+        "risk": risk,
+        "smooth": smooth,
+        "speed": speed,
+        "components": channel.mean(2),
+    }
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Which imitation terms are on, their weights and the softmin temperatures."""
+
+    terms: tuple[str, ...] = LOSS_TERMS
+    weights: dict[str, float] = field(default_factory=lambda: dict.fromkeys(LOSS_TERMS, 1.0))
+    distance_temperature_m: float = 1.0
+    cost_temperature: float = 1.0
+
+    def __post_init__(self) -> None:
+        unknown = set(self.terms) - set(LOSS_TERMS)
+        if unknown:
+            raise ValueError(f"unknown loss terms {sorted(unknown)}; known: {LOSS_TERMS}")
+
+
+def sample_distance(xy: Tensor, demo_xy: Tensor) -> Tensor:
+    """Mean L2 distance over the 30 steps of every sample (B, S, 30, 2) to the demo (B, 30, 2)."""
+    return torch.linalg.vector_norm(xy - demo_xy[:, None], dim=-1).mean(-1)
+
+
+def imitation_losses(
+    cost: Tensor,
+    demo_cost: Tensor,
+    distance: Tensor,
+    valid: Tensor,
+    v_bar: Tensor,
+    demo_speed: Tensor,
+    cfg: LossConfig | None = None,
+) -> dict[str, Tensor]:
+    """The paper's stage-2 losses, averaged over the batch.
+
+    Args:
+        cost: (B, S) sample costs; ``demo_cost`` (B,) the demonstration's cost.
+        distance: (B, S) mean distance of each sample to the demo, m.
+        valid: (B, S) bool, selectable samples (every row must have one).
+        v_bar: (B, 30) target speeds; ``demo_speed`` (B, 30) m/s.
+
+    Returns:
+        ``loss`` (the weighted sum of the switched-on terms) and every term (even when off).
+    """
+    cfg = cfg or LossConfig()
+    big = torch.finfo(cost.dtype).max / 4
+    c_masked = torch.where(valid, cost, big)
+    log_p = functional.log_softmax(-c_masked / cfg.cost_temperature, dim=-1)
+    d_masked = torch.where(valid, distance, big)
+    q = functional.softmax(-d_masked / cfg.distance_temperature_m, dim=-1)
+    sel = -(q * torch.where(valid, log_p, 0.0)).sum(-1)
+    nearest = torch.argmin(d_masked, dim=-1)
+    c_near = torch.gather(cost, 1, nearest[:, None])[:, 0]
+    l2 = (c_near - demo_cost) ** 2
+    n = valid.sum(-1).clamp_min(1)
+    mean = (cost * valid).sum(-1) / n
+    var = (((cost - mean[:, None]) ** 2) * valid).sum(-1) / n
+    con = 1.0 / (var + 1e-3)
+    lv = ((v_bar - demo_speed) ** 2).mean(-1)
+    terms = {"demo": demo_cost, "sel": sel, "l2": l2, "con": con, "v": lv}
+    out = {k: v.mean() for k, v in terms.items()}
+    out["loss"] = sum(cfg.weights.get(k, 1.0) * out[k] for k in cfg.terms)
+    return out
