@@ -19,7 +19,7 @@ from riskmap.context import DrivingContext
 from riskmap.geometry.polyline import resample_polyline
 from riskmap.lattice import sample_lattice, trajectory_lattice
 from riskmap.measurements import Measurements, measure
-from riskmap.model_io import prediction_from_outputs
+from riskmap.model_io import prediction_from_outputs, risk_head_state
 from riskmap.planner import hard_constraints
 
 MEAS_KEYS: tuple[str, ...] = ("d_ref", "d_sdf", "d_tl", "p_col", "accel", "yaw_rate", "speed")
@@ -107,7 +107,7 @@ def measure_window(job: dict[str, Any]) -> dict[str, Any]:
         "routes": routes,
         "route_mask": route_mask,
         "ego_size": np.asarray(ctx.ego_size, np.float32),
-        "state": np.array([ctx.ego_speed, ctx.route_speed_limits[0]], np.float32),
+        "state": risk_head_state(ctx)[0],
     }
 
 

@@ -355,6 +355,33 @@ def export_model(
     return manifest
 
 
+def selection_agreement(
+    model: Predictor, session: Any, contexts: Iterable[Any], num_samples: int = 100
+) -> dict[str, Any]:
+    """End-to-end parity: plan every context under the onnxruntime and the torch outputs.
+
+    Args:
+        contexts: :class:`riskmap.context.DrivingContext` objects (ego frame).
+
+    Returns:
+        ``{"contexts", "same_selection" (share of plans selecting the same sample),
+        "max_abs" (worst output difference)}``.
+    """
+    from riskmap.model_io import prediction_from_outputs, predictor_feeds
+    from riskmap.planner import plan
+
+    same, total, worst = 0, 0, 0.0
+    for ctx in contexts:
+        feeds, index = predictor_feeds(ctx)
+        o, t = onnx_outputs(session, feeds), torch_outputs(model, feeds)
+        worst = max(worst, max_abs_diff(o, t))
+        a = plan(ctx, prediction_from_outputs(o, index, ctx), num_samples=num_samples)
+        b = plan(ctx, prediction_from_outputs(t, index, ctx), num_samples=num_samples)
+        same += a.selected_index == b.selected_index
+        total += 1
+    return {"contexts": total, "same_selection": same / total if total else None, "max_abs": worst}
+
+
 def dataset_feeds(
     root: Path | str, split: str = "test", limit: int = 32
 ) -> list[dict[str, np.ndarray]]:

@@ -47,6 +47,27 @@ OUTPUT_SPEC: dict[str, tuple[str, tuple[str | int, ...]]] = {
     "context": ("float32", ("B", "D")),
 }
 
+# the risk heads (stage 2, an optional second graph of the same model folder); D context width
+RISK_HEADS_INPUT_SPEC: dict[str, tuple[str, tuple[str | int, ...]]] = {
+    "context": ("float32", ("B", "D")),
+    "state": ("float32", ("B", 2)),
+}
+RISK_HEADS_OUTPUT_SPEC: dict[str, tuple[str, tuple[str | int, ...]]] = {
+    "beta": ("float32", ("B", 3, 30)),
+    "lam": ("float32", ("B", 3, 30)),
+    "w_col": ("float32", ("B", 30)),
+    "w_smooth": ("float32", ("B", 2)),
+    "w_d": ("float32", ("B",)),
+    "v_bar": ("float32", ("B", 30)),
+}
+
+
+def risk_head_state(ctx: DrivingContext) -> np.ndarray:
+    """The risk heads' ``state`` input of one context: (1, 2) float32 [ego speed, speed limit
+    of the first route] in m/s, exactly what stage-2 training stored per window."""
+    limit = float(ctx.route_speed_limits[0]) if len(ctx.route_speed_limits) else 0.0
+    return np.array([[ctx.ego_speed, limit]], dtype=np.float32)
+
 
 def predictor_feeds(
     ctx: DrivingContext, spec: FeatureSpec | None = None

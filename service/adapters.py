@@ -4,8 +4,11 @@
 ``riskmap-export``): one ONNX graph, the encoder and SeqMVN predictor. Its inputs are
 :func:`riskmap.model_io.predictor_feeds` of the context with the manifest's feature spec (the
 nearest ``max_agents`` agents and ``max_polylines`` polylines, as in training), its outputs go
-through :func:`riskmap.model_io.prediction_from_outputs`; the cost stays the hand-set one until
-the risk heads are exported.
+through :func:`riskmap.model_io.prediction_from_outputs`. Where the manifest has a
+``risk_heads`` section (``riskmap-export --heads``), a second graph maps the predictor's
+``context`` output and :func:`riskmap.model_io.risk_head_state` to the cost parameters of this
+context (:func:`riskmap.model_io.cost_params_from_outputs`): the learned cost; without it the
+cost is the hand-set one.
 """
 
 from __future__ import annotations
@@ -17,8 +20,12 @@ from riskmap.features import FeatureSpec
 from riskmap.model_io import (
     OUTPUT_SPEC,
     PREDICTOR_FORMAT,
+    RISK_HEADS_INPUT_SPEC,
+    RISK_HEADS_OUTPUT_SPEC,
+    cost_params_from_outputs,
     prediction_from_outputs,
     predictor_feeds,
+    risk_head_state,
 )
 from service.runtime import Inference, InferFn, Manifest, ModelLoadError, register_adapter
 
@@ -43,13 +50,46 @@ def predictor_adapter(sessions: dict[str, Any], manifest: Manifest) -> InferFn:
     except TypeError as exc:
         raise ModelLoadError(f"{manifest.name}: bad feature_spec in the manifest: {exc}") from None
 
+    heads, form = _risk_heads(sessions, manifest)
+    names = list(OUTPUT_NAMES) + (["context"] if heads is not None else [])
+    head_names = list(RISK_HEADS_OUTPUT_SPEC)
+
     def infer(ctx: DrivingContext) -> Inference:
         feeds, index = predictor_feeds(ctx, spec)
-        values = session.run(list(OUTPUT_NAMES), feeds)
-        outputs = dict(zip(OUTPUT_NAMES, values, strict=True))
-        return Inference(prediction_from_outputs(outputs, index, ctx), None)
+        values = session.run(names, feeds)
+        outputs = dict(zip(names, values, strict=True))
+        prediction = prediction_from_outputs(outputs, index, ctx)
+        if heads is None:
+            return Inference(prediction, None)
+        state = risk_head_state(ctx)
+        hv = heads.run(head_names, {"context": outputs["context"], "state": state})
+        params = cost_params_from_outputs(dict(zip(head_names, hv, strict=True)), form)
+        return Inference(prediction, params)
 
     return infer
+
+
+def _risk_heads(sessions: dict[str, Any], manifest: Manifest) -> tuple[Any, str]:
+    """The risk-head session and cost form of a manifest's ``risk_heads`` section (or None)."""
+    section = manifest.raw.get("risk_heads")
+    if not section:
+        return None, "risk"
+    entry = section.get("entry")
+    session = sessions.get(entry)
+    form = section.get("form", "risk")
+    if session is None or form not in ("risk", "linear"):
+        raise ModelLoadError(
+            f"{manifest.name}: risk_heads entry {entry!r} is not a listed ONNX file "
+            f"or its form {form!r} is unknown"
+        )
+    ins = {i.name for i in session.get_inputs()}
+    outs = {o.name for o in session.get_outputs()}
+    if ins != set(RISK_HEADS_INPUT_SPEC) or not set(RISK_HEADS_OUTPUT_SPEC) <= outs:
+        raise ModelLoadError(
+            f"{manifest.name}: the risk heads' inputs {sorted(ins)} / outputs {sorted(outs)} do "
+            f"not match {list(RISK_HEADS_INPUT_SPEC)} / {list(RISK_HEADS_OUTPUT_SPEC)}"
+        )
+    return session, form
 
 
 register_adapter(PREDICTOR_FORMAT, predictor_adapter)

@@ -286,14 +286,30 @@ class OnnxModel:
             "kind": self.kind,
             "format": self.manifest.format,
             "predictor": f"onnx ({self.manifest.entry})",
-            "cost": describe_params(default_params()),
+            "cost": self._describe_cost(),
             "note": (
                 "learned predictor loaded from the manifest (every file's sha256 verified); "
-                "the cost is the hand-set one until the risk heads are exported"
+                + (
+                    "learned cost: the risk heads give the parameters per request"
+                    if self.manifest.raw.get("risk_heads")
+                    else "the cost is the hand-set one (the folder has no risk heads)"
+                )
             ),
             "model_dir": str(self.model_dir),
             "threads": self.threads,
             "manifest": self.manifest.raw,
+        }
+
+    def _describe_cost(self) -> dict[str, Any]:
+        heads = self.manifest.raw.get("risk_heads")
+        if not heads:
+            return describe_params(default_params())
+        return {
+            "learned": True,
+            "entry": heads.get("entry"),
+            "form": heads.get("form"),
+            "time_varying": (heads.get("head_config") or {}).get("time_varying"),
+            "parameters": "per request, from the context feature and [speed, speed limit]",
         }
 
     def close(self) -> None:

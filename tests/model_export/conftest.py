@@ -48,3 +48,15 @@ def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     write_scenes(writer, items, processes=1, task_size=16)
     writer.close()
     return out
+
+
+@pytest.fixture(scope="session")
+def av2_contexts(av2_scenario_dir: Path) -> list:
+    """Driving contexts of every third frame (with 16 history steps) of the real AV2 scenario."""
+    from riskmap.context import DrivingContext
+    from riskmap.extract import extract_request, frames_with_history
+    from riskmap.io.av2 import read_av2_scenario
+
+    scene = read_av2_scenario(av2_scenario_dir)
+    frames = frames_with_history(scene, history=16, horizon=None)[::3]
+    return [DrivingContext.from_request(extract_request(scene, k)) for k in frames]

@@ -20,15 +20,13 @@ from model_export.export import (
     onnx_outputs,
     parity_report,
     random_feeds,
+    selection_agreement,
     torch_outputs,
 )
 from model_export.networks import EncoderConfig, Predictor
 from riskmap.context import DrivingContext
 from riskmap.contract import parse_request
-from riskmap.extract import extract_request, frames_with_history
-from riskmap.io.av2 import read_av2_scenario
 from riskmap.model_io import PREDICTOR_FORMAT, prediction_from_outputs, predictor_feeds
-from riskmap.planner import plan
 
 TINY = EncoderConfig(d_model=32, rnn_dim=16, point_dim=16, heads=2, layers=1, ffn_dim=32)
 
@@ -111,22 +109,13 @@ def test_export_refuses_when_parity_fails(tmp_path: Path) -> None:
 
 
 def test_real_av2_frames_parity_and_same_selected_sample(
-    exported: tuple, av2_scenario_dir: Path
+    exported: tuple, av2_contexts: list
 ) -> None:
     folder, model = exported
     session = make_session(folder / ONNX_NAME)
-    scene = read_av2_scenario(av2_scenario_dir)
-    frames = frames_with_history(scene, history=16, horizon=None)[::3]
-    same = 0
-    for k in frames:
-        ctx = DrivingContext.from_request(extract_request(scene, k))
-        feeds, index = predictor_feeds(ctx)
-        o, t = onnx_outputs(session, feeds), torch_outputs(model, feeds)
-        assert max_abs_diff(o, t) <= 1e-4
-        a = plan(ctx, prediction_from_outputs(o, index, ctx), num_samples=100)
-        b = plan(ctx, prediction_from_outputs(t, index, ctx), num_samples=100)
-        same += a.selected_index == b.selected_index
-    assert same >= 0.99 * len(frames)
+    report = selection_agreement(model, session, av2_contexts)
+    assert report["contexts"] == len(av2_contexts) > 10
+    assert report["max_abs"] <= 1e-4 and report["same_selection"] >= 0.99
 
 
 def test_the_service_runs_the_exported_folder_and_refuses_a_tampered_one(
