@@ -27,15 +27,25 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional
 
-from riskmap.cost import default_params
+from riskmap.cost import EXP_CLAMP, default_params
 
 STEPS = 30
-EXP_CLAMP = 50.0  # as riskmap.cost: exp(min(lambda * d, 50))
 LOSS_TERMS = ("demo", "sel", "l2", "con", "v")
 
 
 def _inv_softplus(x: float) -> float:
     return math.log(math.expm1(x))
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+# risk form: lambda per channel [reference lane, static obstacle, traffic light] has a fixed sign
+# (risk grows away from the lane, towards obstacles and stop lines) and a bounded magnitude
+# (1/m), so exp(lambda * d) cannot run away over the measured range of d
+LAM_SIGN = (1.0, -1.0, -1.0)
+LAM_MAX = (3.0, 6.0, 3.0)
 
 
 @dataclass(frozen=True)
@@ -76,9 +86,13 @@ class RiskHeads(nn.Module):
             beta0, lam0 = [0.1, -0.1, -0.1], [0.0, 0.0, 0.0]
         else:
             beta0, lam0 = d.beta.tolist(), d.lam.tolist()
+        if cfg.form == "risk":  # lambda = sign * max * sigmoid(raw): monotone, bounded risk
+            lam_raw = [_logit(abs(x) / m) for x, m in zip(lam0, LAM_MAX, strict=True)]
+        else:
+            lam_raw = lam0
         init = {
             self.beta: [_inv_softplus(b) for b in beta0] if cfg.form == "risk" else beta0,
-            self.lam: lam0,
+            self.lam: lam_raw,
             self.w_col: [_inv_softplus(float(d.w_col))],
             self.w_smooth: [_inv_softplus(w) for w in d.w_smooth.tolist()],
             self.w_d: [_inv_softplus(d.w_d)],
@@ -104,6 +118,12 @@ class RiskHeads(nn.Module):
         if self.cfg.form == "risk":
             beta = functional.softplus(beta)
         lam = self.lam(h).reshape(B, 3, self.n)
+        if self.cfg.form == "risk":
+            lam = (
+                torch.tensor(LAM_SIGN)[:, None]
+                * torch.tensor(LAM_MAX)[:, None]
+                * torch.sigmoid(lam)
+            )
         w_col = functional.softplus(self.w_col(h)).reshape(B, self.n)
         return {
             "beta": beta.expand(B, 3, STEPS),
@@ -196,7 +216,9 @@ def imitation_losses(
     sel = -(q * torch.where(valid, log_p, 0.0)).sum(-1)
     nearest = torch.argmin(d_masked, dim=-1)
     c_near = torch.gather(cost, 1, nearest[:, None])[:, 0]
-    l2 = (c_near - demo_cost) ** 2
+    # cost regression, Huber (quadratic within 1 of the demo's cost, linear beyond): the
+    # exponential risk makes a squared error of far-off costs explode
+    l2 = functional.smooth_l1_loss(c_near, demo_cost, reduction="none", beta=1.0)
     n = valid.sum(-1).clamp_min(1)
     mean = (cost * valid).sum(-1) / n
     var = (((cost - mean[:, None]) ** 2) * valid).sum(-1) / n

@@ -79,8 +79,13 @@ def to_tensors(arrays: dict[str, np.ndarray], keys: tuple[str, ...]) -> dict[str
 
 
 def selectable(arrays: dict[str, np.ndarray]) -> np.ndarray:
-    """(W,) windows with at least one selectable sample."""
-    return arrays["valid"].any(axis=1)
+    """(W,) windows to imitate: at least one selectable sample, and a demonstration that keeps
+    the planner's hard constraints (SUMO's drivers sometimes cross a stop line on red; the
+    planner may not, so such a demo cannot be imitated)."""
+    keep = arrays["valid"].any(axis=1)
+    if "demo_crosses_red" in arrays:
+        keep &= ~arrays["demo_crosses_red"].astype(bool)
+    return keep
 
 
 def batch_terms(

@@ -54,6 +54,12 @@ class CostParams:
         return beta, lam, w_col
 
 
+# the exponent of a distance channel is capped: risk <= beta * e^10 per point. Far beyond any
+# plausible choice (the hand-set reference-lane risk reaches it 16.7 m off the lane), it keeps
+# learned lambdas from producing overflowing costs (and their gradients) in training
+EXP_CLAMP = 10.0
+
+
 def default_params() -> CostParams:
     """The documented hand-set cost (docs/planner.md): used until a learned model is loaded.
 
@@ -106,7 +112,7 @@ def evaluate_cost(m: Measurements, params: CostParams, v_target: NDArrayF64) -> 
     if params.form == "linear":
         ch = beta.T[None] * d + lam.T[None]
     else:
-        ch = beta.T[None] * np.exp(np.minimum(lam.T[None] * d, 50.0))
+        ch = beta.T[None] * np.exp(np.minimum(lam.T[None] * d, EXP_CLAMP))
     col = w_col[None] * m.p_col
     channel = np.concatenate((ch, col[..., None]), axis=-1)  # (S, T, 4)
     point_risk = channel.sum(axis=-1)
