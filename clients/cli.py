@@ -321,6 +321,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     h = sub.add_parser("health", parents=[common], help="liveness, readiness and the model")
     h.set_defaults(func=_cmd_health)
+
+    # closed loop in SUMO: needs the `sim` extra at run time (libsumo is imported per episode)
+    from clients import sumo_loop
+
+    sumo_loop.add_subparser(sub)
     return parser
 
 

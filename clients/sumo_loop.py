@@ -51,7 +51,8 @@ An episode, every 0.1 s of simulated time (synchronous: the simulation waits for
    progress along the lane chain.
 
 Driver ``sumo`` runs the same episode with SUMO's own driver (the ego is not controlled): the
-reference for progress.
+reference for progress. Driver ``blind`` checks the checks: the ego follows its lane chain at a
+constant 8 m/s through lights and traffic (it should show red-light violations and collisions).
 
 Episode metrics (:data:`EPISODE_KEYS`; metres, seconds, m/s, m/s^3, ms): see
 :class:`EpisodeResult`. :func:`summarize` aggregates episodes, :func:`progress_ratio` compares
@@ -81,6 +82,7 @@ import math
 import multiprocessing as mp
 import os
 import platform
+import re
 import sys
 import tempfile
 import time
@@ -119,7 +121,8 @@ from riskmap.sim.traffic import PARKED, choose_parking, make_trips
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
 DEFAULT_URL = "http://127.0.0.1:8000"
-DRIVERS: tuple[str, ...] = ("service", "sumo")
+DRIVERS: tuple[str, ...] = ("service", "sumo", "blind")
+BLIND_SPEED = 8.0  # m/s: the "blind" driver's constant speed along the lane chain
 DT = 0.1  # s, the simulation step and the planning period
 HISTORY = 16  # frames of history in a request (1.5 s)
 BUFFER = 40  # frames kept per object (4 s): the path behind the front for the box rear
@@ -155,10 +158,12 @@ EPISODE_KEYS: tuple[str, ...] = (
     "yellow_crossings",
     "stop_lines_crossed",
     "progress_m",
+    "progress_before_collision_m",
     "goal_m",
     "route_completion",
     "route_completed",
     "off_route_steps",
+    "off_road_steps",
     "mean_speed_mps",
     "mean_abs_jerk",
     "p95_abs_jerk",
@@ -190,7 +195,9 @@ class EpisodeConfig:
     Attributes:
         seed: the network seed (also SUMO's, the traffic's and the ego draw's); a test-split seed
             unless the caller knows better.
-        driver: ``"service"`` (plans from ``url``) or ``"sumo"`` (SUMO's own driver).
+        driver: ``"service"`` (plans from ``url``), ``"sumo"`` (SUMO's own driver) or
+            ``"blind"`` (a check of the checks: the ego follows its lane chain at a constant
+            8 m/s, blind to lights and traffic).
         duration_s: controlled time; ``round(duration_s / 0.1)`` steps.
         url, encoding, timeout_s, retries, api_key: the service and the client's settings.
         samples: ``options.num_samples`` of every request.
@@ -235,7 +242,9 @@ class EpisodeResult:
         collisions_sumo: distinct (collider, victim) pairs SUMO reported with the ego.
         collision_steps_box: steps at which the ego box overlapped any other box.
         first_collision_s: time of the first collision of either kind (None: none).
-        collision_partners: ids of what the ego touched.
+        collision_partners: ids of what the ego touched (either check).
+        collision_events: ``[t, collider, victim, kind]`` of each pair SUMO reported (the
+            collider is the follower in a rear-end collision).
         red_light_violations: stop lines the ego's front crossed while its movement had red.
         yellow_crossings: the same on yellow (not a violation).
         stop_lines_crossed: signalled stop lines crossed in all.
@@ -243,7 +252,9 @@ class EpisodeResult:
         progress_m: distance along the route's lane chain made good (while within 6.5 m of it).
         goal_m: distance from the start to the goal (25 m past the first signalised stop line).
         route_completion: ``min(progress_m / goal_m, 1)``; ``route_completed`` when it is 1.
-        off_route_steps: steps with the ego more than 6.5 m from the lane chain.
+        progress_before_collision_m: the same up to the first collision.
+        off_route_steps: steps with the ego more than 6.5 m from the lane chain;
+            ``off_road_steps``: steps where SUMO had the ego on no lane at all.
         mean_speed_mps: mean executed speed.
         mean_abs_jerk, p95_abs_jerk, max_abs_jerk: |second difference of the executed speed| /
             0.1 s^2 (the longitudinal jerk actually driven).
@@ -253,7 +264,8 @@ class EpisodeResult:
         request_build_ms_p50: building each request from SUMO's state (client side).
         plan_errors: plans that failed after the client's retries.
         move_errors: ``moveToXY`` calls SUMO refused with keepRoute=3 (retried with 2).
-        statuses: counts of plan statuses (``ok``, ``degraded``, ``fallback``, ``error``).
+        statuses: counts of plan statuses (``ok``, ``degraded``, ``fallback``, ``error``);
+            ``fallback_reasons`` counts the fallbacks' warnings (numbers replaced by ``#``).
         setup_s: network, traffic, warm-up and ego choice; ``wall_s`` the whole episode.
     """
 
@@ -271,15 +283,18 @@ class EpisodeResult:
     collision_steps_box: int = 0
     first_collision_s: float | None = None
     collision_partners: list[str] = field(default_factory=list)
+    collision_events: list[list[Any]] = field(default_factory=list)
     red_light_violations: int = 0
     yellow_crossings: int = 0
     stop_lines_crossed: int = 0
     light_events: list[list[Any]] = field(default_factory=list)
     progress_m: float = 0.0
+    progress_before_collision_m: float = 0.0
     goal_m: float = 0.0
     route_completion: float = 0.0
     route_completed: bool = False
     off_route_steps: int = 0
+    off_road_steps: int = 0
     mean_speed_mps: float = 0.0
     mean_abs_jerk: float = 0.0
     p95_abs_jerk: float = 0.0
@@ -292,6 +307,7 @@ class EpisodeResult:
     plan_errors: int = 0
     move_errors: int = 0
     statuses: dict[str, int] = field(default_factory=dict)
+    fallback_reasons: dict[str, int] = field(default_factory=dict)
     setup_s: float = 0.0
     wall_s: float = 0.0
 
@@ -596,6 +612,8 @@ class Tracker:
         along SUMO's heading before the path is that long), the centre the midpoint, the heading
         rear -> front, the velocity SUMO's speed along it.
         """
+        if slots.size == 0:
+            return np.zeros((0, last, 5)), np.zeros((0, last), dtype=bool)
         front = self.front[slots]
         valid = self.valid[slots]
         yaw_sumo = compass_to_yaw(self.angle[slots])
@@ -742,6 +760,11 @@ class _Episode:
                 recs[oid] = (x, y, d[ANG], d[SPD])
                 if is_person:
                     persons.add(oid)
+        ego = getattr(self, "ego", None)
+        if ego is not None and ego not in recs and ego in ls.vehicle.getIDList():
+            # placed off every lane (moveToXY keeps it, the lane-based subscription drops it)
+            x, y = ls.vehicle.getPosition(ego)
+            recs[ego] = (x, y, ls.vehicle.getAngle(ego), ls.vehicle.getSpeed(ego))
 
         def describe(oid: str) -> tuple[float, float, int, str]:
             if oid in persons:
@@ -828,7 +851,7 @@ class _Episode:
         self.ego_hist = states[0].copy()  # (16, 5) box states, newest last
         self.ego_valid = valid[0].copy()
         s0, _ = self.chain.locate(self.ego_hist[-1, :2], 0.0, behind=0.0, ahead=self.chain.length)
-        self.s_start = self.s_near = self.s_best = s0
+        self.s_start = self.s_near = self.s_best = self.s_clean = s0
         signal_lanes = {g.lane_id for g in self.signals}
         goal = self.chain.length
         for lid, end in zip(self.chain.lane_ids, self.chain.lane_end, strict=True):
@@ -839,7 +862,7 @@ class _Episode:
         self.speeds: list[float] = [float(ls.vehicle.getSpeed(ego))]
         self.plan: NDArrayF64 | None = None
         self.plan_age = 0
-        if self.cfg.driver == "service":
+        if self.cfg.driver != "sumo":
             ls.vehicle.setSpeedMode(ego, 0)
             ls.vehicle.setLaneChangeMode(ego, 0)
 
@@ -985,9 +1008,20 @@ class _Episode:
         if total is not None:
             timing["server"].append(float(total))
         statuses[res.status] = statuses.get(res.status, 0) + 1
+        if res.status == "fallback":
+            for w in res.warnings or ["(no warning)"]:
+                key = re.sub(r"[0-9]+(\.[0-9]+)?", "#", str(w))[:160]
+                self.result.fallback_reasons[key] = self.result.fallback_reasons.get(key, 0) + 1
         self.plan = np.asarray(res.trajectory, dtype=np.float64)
         self.plan_age = 0
         return self.plan[0]
+
+    def _blind_row(self) -> NDArrayF64:
+        """The "blind" driver: BLIND_SPEED m/s along the lane chain, whatever is in the way."""
+        s = self.s_near + BLIND_SPEED * DT
+        a, b = self.chain.points_at(np.array([s, s + 0.5]))
+        yaw = math.atan2(b[1] - a[1], b[0] - a[0])
+        return np.array([DT, a[0], a[1], yaw, BLIND_SPEED, 0.0])
 
     def _fallback_row(self) -> NDArrayF64:
         """The previous plan one step further, or a 3 m/s^2 stop along the heading."""
@@ -1006,7 +1040,7 @@ class _Episode:
         s = self.tracker.slot.get(self.ego)
         if s is None or not self.tracker.valid[s, -1]:
             return None
-        if self.cfg.driver == "service":
+        if self.cfg.driver != "sumo":
             return self.commanded, self.commanded_speed
         states, _ = self.tracker.boxes(np.array([s]), 1)
         return states[0, -1], float(self.tracker.speed[s, -1])
@@ -1022,6 +1056,7 @@ class _Episode:
                 if pair not in self.pairs:
                     self.pairs.add(pair)
                     r.collisions_sumo += 1
+                    r.collision_events.append([round(t, 3), c.collider, c.victim, c.type])
                     if other not in r.collision_partners:
                         r.collision_partners.append(other)
                 hit = True
@@ -1071,11 +1106,15 @@ class _Episode:
                     r.yellow_crossings += 1
 
         # progress along the chain
+        if not ls.vehicle.getLaneID(self.ego):
+            r.off_road_steps += 1
         s, dist = self.chain.locate(after[:2], self.s_near)
         self.off_route = dist > ON_ROUTE_M
         if not self.off_route:
             self.s_near = s
             self.s_best = max(self.s_best, s)
+            if not r.collision:
+                self.s_clean = self.s_best
         else:
             r.off_route_steps += 1
 
@@ -1137,6 +1176,8 @@ class _Episode:
                 before = self.ego_hist[-1].copy()
                 if client is not None:
                     self._command(self._next_row(client, step, timing))
+                elif cfg.driver == "blind":
+                    self._command(self._blind_row())
                 ls.simulationStep()
                 self._record()
                 now = self._ego_now()
@@ -1155,6 +1196,7 @@ class _Episode:
                 client.close()
         r.ran_all_steps = r.steps == r.steps_planned
         r.progress_m = float(max(self.s_best - self.s_start, 0.0))
+        r.progress_before_collision_m = float(max(self.s_clean - self.s_start, 0.0))
         r.route_completion = float(min(r.progress_m / r.goal_m, 1.0))
         r.route_completed = r.route_completion >= 1.0 - 1e-9
         sp = np.asarray(self.speeds)
