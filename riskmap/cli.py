@@ -52,7 +52,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     except ImportError as exc:  # the serve extra is not installed
         print(f"riskmap serve needs the 'serve' extra: {exc}", file=sys.stderr)
         return 2
-    return serve(host=args.host, port=args.port, workers=args.workers)
+    return serve(host=args.host, port=args.port, workers=args.workers)  # None: RISKMAP_* or default
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,9 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pretty", action="store_true", help="indent the JSON")
     p.set_defaults(func=_cmd_plan)
     s = sub.add_parser("serve", help="run the planning service (uvicorn)")
-    s.add_argument("--host", default="127.0.0.1")
-    s.add_argument("--port", type=int, default=8000)
-    s.add_argument("--workers", type=int, default=1)
+    s.add_argument("--host", default=None, help="default $RISKMAP_HOST or 127.0.0.1")
+    s.add_argument("--port", type=int, default=None, help="default $RISKMAP_PORT or 8000")
+    s.add_argument("--workers", type=int, default=None, help="default $RISKMAP_WORKERS or 1")
     s.set_defaults(func=_cmd_serve)
     args = parser.parse_args(argv)
     return int(args.func(args))

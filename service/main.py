@@ -8,15 +8,19 @@ from service import apply_thread_env
 from service.settings import Settings
 
 
-def serve(host: str = "127.0.0.1", port: int = 8000, workers: int = 1) -> int:
+def serve(host: str | None = None, port: int | None = None, workers: int | None = None) -> int:
     """Run uvicorn with ``workers`` processes of ``service.app:create_app``; returns 0 on a
-    clean stop.
+    clean stop. An argument left None takes its setting (``RISKMAP_HOST``, ``RISKMAP_PORT``,
+    ``RISKMAP_WORKERS``; defaults 127.0.0.1, 8000, 1).
 
     The threads-per-session setting (``RISKMAP_THREADS``) is exported as ``OMP_NUM_THREADS``
     and friends first, so that every worker's numpy and onnxruntime start with it. Every other
     setting is read from ``RISKMAP_*`` variables by each worker.
     """
     settings = Settings()
+    host = settings.host if host is None else host
+    port = settings.port if port is None else port
+    workers = settings.workers if workers is None else workers
     os.environ["RISKMAP_THREADS"] = str(settings.threads)
     apply_thread_env(settings.threads)
     import uvicorn
