@@ -62,7 +62,7 @@ def test_right_key_is_served(auth_server: Server, headers: dict[str, str]) -> No
         r = post_plan(c, valid_request(), "msgpack", path="/plan")
         assert r.status_code == 200
         assert len(decode(r)["trajectory"]) == 30
-        assert c.get("/v1/model").json()["kind"] == "handset"
+        assert c.get("/v1/model").json()["kind"] == "onnx"  # the committed default model
 
 
 def test_health_ready_metrics_stay_open(auth_server: Server) -> None:
