@@ -105,14 +105,23 @@ def _tables(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     import shlex
     from pathlib import Path
 
-    from model_export.evaluate_planner import run_tables, tables_markdown, write_results_section
+    from model_export.evaluate_planner import (
+        plot_tables,
+        run_tables,
+        tables_markdown,
+        write_results_section,
+    )
 
     base = json.loads(Path(args.config).read_text(encoding="utf-8"))
     samples = {int(k): v for k, v in (t.split("=", 1) for t in args.samples)}
     real = dict(t.split("=", 1) for t in args.real)
     doc = run_tables(base, args.runs, samples, real, f"{args.runs}/tables.json")
     command = "riskmap-eval " + shlex.join(list(argv) if argv is not None else sys.argv[1:])
-    md = tables_markdown(doc, command)
+    plot = plot_tables(doc, str(Path(args.doc).parent / "img" / "stage2_tables.png"))
+    md = (
+        tables_markdown(doc, command)
+        + f"\n![Tables I-III]({Path(plot).relative_to(Path(args.doc).parent)})\n"
+    )
     write_results_section(md, args.doc)
     print(md)
     return 0

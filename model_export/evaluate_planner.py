@@ -312,6 +312,47 @@ def tables_markdown(doc: dict[str, Any], command: str) -> str:
     return "\n".join(out) + "\n"
 
 
+def plot_tables(doc: dict[str, Any], path: str = "docs/img/stage2_tables.png") -> str:
+    """Bar charts of the tables' numbers (Table I ADE and collision at 3 s per method, Table II
+    ADE per variant and sample count, Table III ADE per removed term); returns ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    test = doc["results"]["test"]
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
+    methods = [m for m in ("constant_velocity", "handset", "bc", "riskmap") if m in test]
+    names = {"constant_velocity": "CV", "handset": "hand-set", "bc": "BC", "riskmap": "RiskMap"}
+    for ax, key, label in ((axes[0], "ade", "ADE (m)"), (axes[1], "collision_3s", "coll. 3 s")):
+        ax.bar([names[m] for m in methods], [test[m][key] for m in methods], color="tab:blue")
+        ax.set_title(f"Table I: {label}")
+        ax.grid(axis="y", alpha=0.3)
+    samples = doc["results"].get("samples", {})
+    variants = [("risk_const", "Risk const"), ("ln_tv", "LN TV")]
+    bars = [(lab, test[v]["ade"]) for v, lab in variants if v in test]
+    bars += [
+        (f"Risk TV {n}", r["riskmap"]["ade"])
+        for n, r in sorted(samples.items(), key=lambda x: int(x[0]))
+    ]
+    axes[2].bar([b[0] for b in bars], [b[1] for b in bars], color="tab:green")
+    axes[2].set_title("Table II: ADE (m)")
+    axes[2].tick_params(axis="x", rotation=30)
+    terms = [(f"no_{t}", f"-{t}") for t in ("v", "sel", "con", "l2", "demo")]
+    rows = [("all", test["riskmap"]["ade"])] + [
+        (lab, test[v]["ade"]) for v, lab in terms if v in test
+    ]
+    axes[3].bar([r[0] for r in rows], [r[1] for r in rows], color="tab:orange")
+    axes[3].set_title("Table III: ADE (m), one loss term removed")
+    for ax in axes[2:]:
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def write_results_section(markdown: str, path: str = "docs/results.md") -> None:
     """Replace the stage-2 section of ``docs/results.md`` (between its markers) or append it."""
     begin, end = "<!-- stage2-tables:begin -->", "<!-- stage2-tables:end -->"
