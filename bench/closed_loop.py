@@ -133,8 +133,8 @@ def render_doc_section(doc: dict[str, Any], table: str) -> str:
         f"Run on {doc['created']} with `{doc['command']}` ({doc['wall_s'] / 60:.0f} min).",
         "",
         f"Machine: {m['cpus']} cores ({m['processor']}), no GPU, {m['platform']}, Python "
-        f"{m['python']}; shared with a training job and other tests during the run "
-        f"(load average {m.get('load_average', '?')} at the end).",
+        f"{m['python']}; load average {m.get('load_average', '?')} at the end (1, 5, 15 min: "
+        "above 1 means other jobs shared the machine and inflated the latencies).",
         "",
         f"Episodes: {cfg['episodes']} network seeds of the test split "
         f"({', '.join(str(s) for s in doc['seeds'])}), {cfg['duration']:.0f} s controlled each "

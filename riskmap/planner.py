@@ -28,12 +28,14 @@ from riskmap.lattice import (
     frenet_to_cartesian,
     sample_lattice,
 )
-from riskmap.measurements import Measurements, measure
+from riskmap.measurements import D_TL_NONE, Measurements, measure
 from riskmap.prediction import Prediction, constant_velocity
 from riskmap.types import NDArrayBool, NDArrayF64
 
 P_COL_MAX = 0.5  # samples whose collision probability exceeds this at any step are excluded
 FALLBACK_DECEL = 3.0  # m/s^2, comfortable stop
+EMERGENCY_DECEL = 8.0  # m/s^2, the fallback's hardest braking (a hazard nearer than a comfy stop)
+STOP_MARGIN_M = 1.0  # m left before a hazard by the fallback stop
 MAX_EXCESS = 0.5  # a sample over a kinematic limit by more than 50 % is never chosen
 
 
@@ -92,21 +94,65 @@ def safe_but_infeasible(lat: Lattice, m: Measurements) -> NDArrayBool:
     )
 
 
-def stopping_trajectory(ctx: DrivingContext) -> NDArrayF64:
-    """A comfortable stop along the current lane: (30, 6) [t, x, y, yaw, v, a], ego frame.
+def hazard_gap(ctx: DrivingContext, m: Measurements | None = None) -> float:
+    """Free distance ahead of the ego's front (m, ego frame) to the nearest hazard in its
+    corridor at t = 0: a vehicle or person (box), a static obstacle (its polygon's edges), or a red
+    or yellow stop line on a sample's way (``m.d_tl`` of the samples' first point); ``inf`` when
+    there is none. A moving lead vehicle counts by the distance it needs to stop at
+    ``FALLBACK_DECEL`` added to its gap."""
+    half_l, half_w = 0.5 * float(ctx.ego_size[0]), 0.5 * float(ctx.ego_size[1])
+    gaps = [np.inf]
+    if len(ctx.agent_ids):
+        now = ctx.agent_states[:, -1]  # (N, 5) [x, y, yaw, vx, vy]
+        seen = ctx.agent_mask[:, -1]
+        lateral = np.abs(now[:, 1]) < half_w + 0.5 * ctx.agent_sizes[:, 1] + 0.3
+        ahead = seen & lateral & (now[:, 0] > 0.0)
+        if ahead.any():
+            u = np.maximum(now[ahead, 3], 0.0)  # lead speed along the ego's heading
+            gap = now[ahead, 0] - half_l - 0.5 * ctx.agent_sizes[ahead, 0]
+            gaps.append(float(np.min(gap + u**2 / (2 * FALLBACK_DECEL))))
+    frac = np.linspace(0.0, 1.0, 41)[None, :, None]
+    for poly in ctx.obstacles:
+        corners = np.asarray(poly, dtype=np.float64)
+        edges = np.roll(corners, -1, axis=0) - corners  # closed polygon, (P, 2)
+        pts = (corners[:, None] + frac * edges[:, None]).reshape(-1, 2)  # points along the edges
+        inside = (np.abs(pts[:, 1]) < half_w + 0.3) & (pts[:, 0] > 0.0)
+        if inside.any():
+            gaps.append(float(pts[inside, 0].min()) - half_l)
+    if m is not None and m.d_tl.size:
+        first = m.d_tl[:, 0]
+        ahead = first[(first > 0.0) & (first < D_TL_NONE)]
+        if ahead.size:
+            gaps.append(float(ahead.min()) + ctx.ego_speed * 0.1)
+    return float(min(gaps))
 
-    Decelerates at ``FALLBACK_DECEL`` until standstill, holding its current lateral offset from
-    the first route line.
+
+def stopping_decel(ctx: DrivingContext, m: Measurements | None = None) -> float:
+    """Deceleration of the fallback stop (m/s^2): ``FALLBACK_DECEL``, or what stops
+    ``STOP_MARGIN_M`` short of :func:`hazard_gap` when that is more, at most
+    ``EMERGENCY_DECEL``."""
+    v = max(ctx.ego_speed, 0.0)
+    room = hazard_gap(ctx, m) - STOP_MARGIN_M
+    need = v**2 / (2.0 * room) if room > 0.0 else EMERGENCY_DECEL
+    return float(np.clip(need, FALLBACK_DECEL, EMERGENCY_DECEL))
+
+
+def stopping_trajectory(ctx: DrivingContext, decel: float = FALLBACK_DECEL) -> NDArrayF64:
+    """A stop along the current lane: (30, 6) [t, x, y, yaw, v, a], ego frame.
+
+    Decelerates at ``decel`` m/s^2 (``FALLBACK_DECEL``, comfortable, unless the planner needs
+    more: :func:`stopping_decel`) until standstill, holding its current lateral offset from the
+    first route line.
     """
     ref = ctx.routes[0]
     s0, sd0, _, d0, _, _ = frenet_start(ref, ctx.ego_speed, 0.0, 0.0)
     t = T_GRID
     sd0 = max(sd0, 0.0)  # facing against the line: stop where it stands
-    t_stop = sd0 / FALLBACK_DECEL
+    t_stop = sd0 / decel
     tc = np.minimum(t, t_stop)
-    s = s0 + sd0 * tc - 0.5 * FALLBACK_DECEL * tc**2
-    s_d = np.maximum(sd0 - FALLBACK_DECEL * t, 0.0)
-    s_dd = np.where(t < t_stop, -FALLBACK_DECEL, 0.0)
+    s = s0 + sd0 * tc - 0.5 * decel * tc**2
+    s_d = np.maximum(sd0 - decel * t, 0.0)
+    s_dd = np.where(t < t_stop, -decel, 0.0)
     z = np.zeros_like(t)
     xy, yaw, v, a, _ = frenet_to_cartesian(
         ref, s[None], s_d[None], s_dd[None], (z + d0)[None], z[None], z[None]
@@ -173,10 +219,12 @@ def plan(
         status = "ok"
     else:
         idx = -1
-        traj = stopping_trajectory(ctx)
+        decel = stopping_decel(ctx, m)
+        traj = stopping_trajectory(ctx, decel)
         status = "fallback"
         why = ", ".join(f"{k} {v}" for k, v in exclusions.items() if v)
-        warnings.append(f"no acceptable sample ({why} of {lat.count} excluded): stopping")
+        how = "stopping" if decel <= FALLBACK_DECEL else f"braking at {decel:.1f} m/s^2"
+        warnings.append(f"no acceptable sample ({why} of {lat.count} excluded): {how}")
     t3 = time.perf_counter()
     timing.update(lattice=(t1 - t0) * 1e3, measurements=(t2 - t1) * 1e3, cost=(t3 - t2) * 1e3)
     return PlanResult(
@@ -322,5 +370,6 @@ __all__ = [
     "hard_constraints",
     "plan",
     "plan_request",
+    "stopping_decel",
     "stopping_trajectory",
 ]

@@ -10,9 +10,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from riskmap.context import DrivingContext
-from riskmap.contract import PlanResponse
+from riskmap.contract import PlanResponse, parse_request
 from riskmap.geometry.se2 import wrap_angle
-from riskmap.planner import FALLBACK_DECEL, plan, plan_request
+from riskmap.planner import EMERGENCY_DECEL, FALLBACK_DECEL, plan, plan_request
 from riskmap.synthetic import LANE_WIDTH, straight_road
 
 
@@ -72,8 +72,33 @@ def test_no_acceptable_sample_gives_a_comfortable_stop() -> None:
     assert resp["status"] == "fallback" and resp["selected_index"] == -1
     assert any("no acceptable sample" in w for w in resp["warnings"])
     traj = np.asarray(_ego_traj(doc))
-    np.testing.assert_allclose(traj[:5, 5], -FALLBACK_DECEL, atol=1e-6)
+    # the wall is nearer than a comfortable stop needs: the fallback brakes as hard as it may
+    np.testing.assert_allclose(traj[:5, 5], -EMERGENCY_DECEL, atol=1e-6)
     assert traj[-1, 4] == pytest.approx(0.0, abs=1e-9)
+    assert any("braking at 8.0 m/s^2" in w for w in resp["warnings"])
+
+
+def test_fallback_brakes_harder_only_when_a_hazard_is_nearer_than_a_comfortable_stop() -> None:
+    from riskmap.context import DrivingContext
+    from riskmap.planner import stopping_decel, stopping_trajectory
+
+    def ctx(agents: list[dict]) -> DrivingContext:
+        return DrivingContext.from_request(
+            parse_request(straight_road(lanes=1, ego_speed=12.0, agents=agents))
+        )
+
+    assert stopping_decel(ctx([])) == FALLBACK_DECEL
+    assert stopping_decel(ctx([{"x": 60.0, "y": 0.0, "vx": 0.0}])) == FALLBACK_DECEL
+    assert stopping_decel(ctx([{"x": 15.0, "y": 3.5, "vx": 0.0}])) == FALLBACK_DECEL  # next lane
+    assert stopping_decel(ctx([{"x": 20.0, "y": 0.0, "vx": 11.0}])) == FALLBACK_DECEL  # moving
+    near = ctx([{"x": 15.0, "y": 0.0, "vx": 0.0}])
+    decel = stopping_decel(near)
+    assert FALLBACK_DECEL < decel <= EMERGENCY_DECEL
+    traj = stopping_trajectory(near, decel)
+    front = traj[:, 1] + 0.5 * near.ego_size[0]
+    rear_of_car = 15.0 - 0.5 * near.agent_sizes[0, 0]
+    assert traj[-1, 4] == pytest.approx(0.0, abs=1e-9)
+    assert front.max() <= rear_of_car - 0.9  # stops short of it, with the margin
 
 
 @pytest.mark.parametrize("level", ["trajectory", "summary", "full"])
