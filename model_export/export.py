@@ -151,10 +151,13 @@ def onnx_outputs(session: Any, feeds: dict[str, np.ndarray]) -> dict[str, np.nda
     return dict(zip(OUTPUT_KEYS, res, strict=True))
 
 
-def max_abs_diff(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> float:
-    """Largest absolute difference over all outputs (inf where shapes differ or not finite)."""
+def max_abs_diff(
+    a: dict[str, np.ndarray], b: dict[str, np.ndarray], keys: Iterable[str] = OUTPUT_KEYS
+) -> float:
+    """Largest absolute difference over the outputs ``keys`` (inf where shapes differ or not
+    finite)."""
     worst = 0.0
-    for k in OUTPUT_KEYS:
+    for k in keys:
         if a[k].shape != b[k].shape or not (np.isfinite(a[k]).all() and np.isfinite(b[k]).all()):
             return float("inf")
         worst = max(worst, float(np.max(np.abs(a[k].astype(np.float64) - b[k]), initial=0.0)))
@@ -231,10 +234,7 @@ def export_onnx(model: Predictor, path: Path, spec: FeatureSpec | None = None) -
         dynamic_shapes[k] = {i: dims[s] for i, s in enumerate(shape) if s in dims}
     wrapper = OnnxPredictor(model).eval()
     path.parent.mkdir(parents=True, exist_ok=True)
-    with warnings.catch_warnings():
-        # the exporter notes that axis B is named B twice (one Dim shared by every input)
-        warnings.filterwarnings("ignore", message=".*axis name.*will not be used")
-        _export(wrapper, args, path, dynamic_shapes)
+    dynamo_export(wrapper, args, path, dynamic_shapes, INPUT_KEYS, OUTPUT_KEYS)
     proto = onnx.load(str(path))
     onnx.checker.check_model(proto, full_check=True)
     problems = []
@@ -255,19 +255,31 @@ def export_onnx(model: Predictor, path: Path, spec: FeatureSpec | None = None) -
     return meta
 
 
-def _export(wrapper: torch.nn.Module, args: tuple, path: Path, dynamic_shapes: dict) -> None:
-    torch.onnx.export(
-        wrapper,
-        args,
-        str(path),
-        dynamo=True,
-        opset_version=OPSET,
-        input_names=list(INPUT_KEYS),
-        output_names=list(OUTPUT_KEYS),
-        dynamic_shapes=dynamic_shapes,
-        external_data=False,
-        verbose=False,
-    )
+def dynamo_export(
+    wrapper: torch.nn.Module,
+    args: tuple,
+    path: Path,
+    dynamic_shapes: dict,
+    input_names: Iterable[str],
+    output_names: Iterable[str],
+) -> None:
+    """torch's dynamo exporter at ``OPSET``, one file without external data (every graph of a
+    model folder is exported through here)."""
+    with warnings.catch_warnings():
+        # the exporter notes that axis B is named B twice (one Dim shared by every input)
+        warnings.filterwarnings("ignore", message=".*axis name.*will not be used")
+        torch.onnx.export(
+            wrapper,
+            args,
+            str(path),
+            dynamo=True,
+            opset_version=OPSET,
+            input_names=list(input_names),
+            output_names=list(output_names),
+            dynamic_shapes=dynamic_shapes,
+            external_data=False,
+            verbose=False,
+        )
 
 
 def metadata(model: Predictor, spec: FeatureSpec) -> dict[str, Any]:

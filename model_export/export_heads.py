@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +29,15 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from model_export.cost_model import HeadConfig, RiskHeads
-from model_export.export import OPSET, ExportError, make_session, sha256_file
+from model_export.cost_model import RiskHeads
+from model_export.export import (
+    ExportError,
+    dynamo_export,
+    make_session,
+    max_abs_diff,
+    sha256_file,
+)
+from model_export.train_cost import load_heads_checkpoint
 from riskmap.cost import evaluate_cost
 from riskmap.model_io import (
     RISK_HEADS_INPUT_SPEC,
@@ -57,14 +63,6 @@ class OnnxRiskHeads(nn.Module):
         return tuple(out[k] for k in HEADS_OUTPUTS)
 
 
-def load_heads_checkpoint(path: Path | str) -> tuple[RiskHeads, dict[str, Any]]:
-    """The eval-mode heads of a ``riskmap-train cost`` checkpoint and the checkpoint dict."""
-    ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
-    heads = RiskHeads(HeadConfig(**ckpt["head_config"]))
-    heads.load_state_dict(ckpt["heads"])
-    return heads.eval(), ckpt
-
-
 def torch_head_outputs(heads: RiskHeads, context: np.ndarray, state: np.ndarray) -> dict:
     """``context`` (B, D), ``state`` (B, 2) m/s -> {name: (B, ...) float32 arrays}."""
     with torch.no_grad():
@@ -85,20 +83,10 @@ def export_heads_onnx(heads: RiskHeads, path: Path) -> None:
     d = heads.cfg.context_dim
     ex = (torch.randn(3, d), torch.tensor([[5.0, 13.9], [0.0, 8.3], [12.0, 20.0]]))
     batch = torch.export.Dim("B")
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*axis name.*will not be used")
-        torch.onnx.export(
-            OnnxRiskHeads(heads).eval(),
-            ex,
-            str(path),
-            dynamo=True,
-            opset_version=OPSET,
-            input_names=list(RISK_HEADS_INPUT_SPEC),
-            output_names=list(HEADS_OUTPUTS),
-            dynamic_shapes={"context": {0: batch}, "state": {0: batch}},
-            external_data=False,
-            verbose=False,
-        )
+    dynamo_export(
+        OnnxRiskHeads(heads).eval(), ex, path, {"context": {0: batch}, "state": {0: batch}},
+        RISK_HEADS_INPUT_SPEC, HEADS_OUTPUTS,
+    )  # fmt: skip
     proto = onnx.load(str(path))
     onnx.checker.check_model(proto, full_check=True)
     for value in (*proto.graph.input, *proto.graph.output):
@@ -119,7 +107,7 @@ def export_heads_onnx(heads: RiskHeads, path: Path) -> None:
 
 def _diff(a: dict, b: dict) -> tuple[float, float]:
     """(max absolute difference, max difference relative to each output's scale)."""
-    absd = max(float(np.max(np.abs(a[k] - b[k]))) for k in HEADS_OUTPUTS)
+    absd = max_abs_diff(a, b, HEADS_OUTPUTS)
     rel = max(
         float(np.max(np.abs(a[k] - b[k]) / np.maximum(np.abs(a[k]), 1.0))) for k in HEADS_OUTPUTS
     )

@@ -200,12 +200,18 @@ def train_cost(cfg: CostTrainConfig) -> dict[str, Any]:
     return summary
 
 
-def load_heads(path: Path | str) -> RiskHeads:
-    """The eval-mode :class:`RiskHeads` of a ``best.pt``."""
+def load_heads_checkpoint(path: Path | str) -> tuple[RiskHeads, dict[str, Any]]:
+    """The eval-mode :class:`RiskHeads` of a ``best.pt`` (or an exported ``risk_heads.pt``) and
+    the checkpoint dict."""
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
     heads = RiskHeads(HeadConfig(**ckpt["head_config"]))
     heads.load_state_dict(ckpt["heads"])
-    return heads.eval()
+    return heads.eval(), ckpt
+
+
+def load_heads(path: Path | str) -> RiskHeads:
+    """The eval-mode :class:`RiskHeads` of a ``best.pt``."""
+    return load_heads_checkpoint(path)[0]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -73,12 +73,8 @@ def test_default_model_plans_like_torch_on_real_av2_frames(
 
 
 def test_default_model_ships_learned_risk_heads_in_parity(default_model: tuple) -> None:
-    from model_export.export_heads import (
-        HEADS_NAME,
-        HEADS_WEIGHTS,
-        heads_parity,
-        load_heads_checkpoint,
-    )
+    from model_export.export_heads import HEADS_NAME, HEADS_WEIGHTS, heads_parity
+    from model_export.train_cost import load_heads_checkpoint
 
     manifest, _, _ = default_model
     section = manifest.raw.get("risk_heads")
