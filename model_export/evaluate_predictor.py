@@ -39,7 +39,7 @@ from torch import Tensor
 
 from model_export.data import WindowDataset, collate
 from model_export.losses import gaussian_nll, min_ade_fde, mode_ade
-from model_export.networks import INPUT_KEYS, EncoderConfig, Predictor
+from model_export.networks import INPUT_KEYS, Predictor, encoder_config_from_dict
 from riskmap.context import HISTORY_T
 from riskmap.prediction import constant_velocity_from_states
 
@@ -74,7 +74,7 @@ class DatasetSpec:
 def load_predictor(path: Path | str) -> tuple[Predictor, dict[str, Any]]:
     """The :class:`Predictor` of a training checkpoint (``best.pt`` / ``last.pt``), in eval mode."""
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
-    cfg = EncoderConfig(**ckpt["config"]["model"])
+    cfg = encoder_config_from_dict(ckpt["config"]["model"])
     model = Predictor(cfg)
     model.load_state_dict(ckpt["model"])
     model.eval()

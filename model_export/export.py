@@ -42,10 +42,10 @@ from model_export.networks import (
     MASK_VALUE,
     OUTPUT_KEYS,
     SIZE_SCALE,
-    EncoderConfig,
     OnnxPredictor,
     Predictor,
     count_parameters,
+    encoder_config_from_dict,
 )
 from riskmap.features import (
     MAP_TYPES,
@@ -81,7 +81,7 @@ def load_checkpoint(path: Path | str) -> tuple[Predictor, dict[str, Any]]:
     """The eval-mode :class:`Predictor` of a training checkpoint or of an exported
     ``predictor.pt``, and the checkpoint dict."""
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
-    model = Predictor(EncoderConfig(**ckpt["config"]["model"]))
+    model = Predictor(encoder_config_from_dict(ckpt["config"]["model"]))
     model.load_state_dict(ckpt["model"])
     return model.eval(), ckpt
 

@@ -21,9 +21,17 @@ Encoding (:class:`ContextEncoder`):
   False.
 
 Decoding (:class:`SeqMVNDecoder`): every agent token plus a learned mode embedding -> MLP ->
-T_f x (mu_x, mu_y, log_sigma_x, log_sigma_y, rho_raw) and one logit per mode. ``mu`` is an offset
-(in units of ``offset_scale`` metres) from the agent's last observed position; ``sigma`` =
-exp(clamp(log_sigma, -4, 4)) metres; ``rho`` = 0.99 tanh(rho_raw).
+T_f x (mu_x, mu_y, log_sigma_x, log_sigma_y, rho_raw) and one logit per mode; ``sigma`` =
+exp(clamp(log_sigma, -4, 4)) metres; ``rho`` = 0.99 tanh(rho_raw). ``mu`` depends on the
+config's ``anchor``:
+
+- ``"cv"`` (the default): a residual on the constant-velocity extrapolation of the agent's last
+  observed state, written in the agent's own heading frame (x forward, y left) and rotated into
+  the ego frame: ``mu = p_last + v_last * (t - tau_last) + R(yaw_last) @ raw_mu * offset_scale``.
+  An untrained decoder so starts at the constant-velocity baseline, and "brake", "turn left"
+  look the same for every agent whatever its heading in the ego frame.
+- ``"last"``: an offset in the ego frame from the last observed position (checkpoints saved
+  before ``anchor`` existed; :func:`encoder_config_from_dict` keeps them loading as they were).
 
 Everything in ``forward`` is exportable with the dynamo ONNX exporter (opset 18): no packed
 sequences, no boolean indexing, no data-dependent Python control flow. :class:`OnnxPredictor`
@@ -45,6 +53,9 @@ NUM_AGENT_TYPES = 4
 NUM_MAP_TYPES = len(MAP_TYPES)
 SIZE_SCALE = 5.0  # m, agent length / width
 MASK_VALUE = -1e4  # additive attention mask for padded keys (finite: no NaN, exp underflows to 0)
+ANCHORS: tuple[str, ...] = ("cv", "last")
+DT = 0.1  # s, the history and future step
+HISTORY_STEPS = 16  # history steps at t = -1.5 ... 0 s
 
 INPUT_KEYS: tuple[str, ...] = (
     "ego",
@@ -80,10 +91,22 @@ class EncoderConfig:
     type_dim: int = 16
     attr_dim: int = 5
     offset_scale: float = 10.0  # m per unit of the decoder's raw mu output
+    anchor: str = "cv"  # "cv" or "last" (module docstring)
 
     def __post_init__(self) -> None:
         if self.d_model % self.heads:
             raise ValueError(f"d_model {self.d_model} is not a multiple of heads {self.heads}")
+        if self.anchor not in ANCHORS:
+            raise ValueError(f"anchor {self.anchor!r} is not one of {ANCHORS}")
+
+
+def encoder_config_from_dict(data: dict[str, object]) -> EncoderConfig:
+    """The :class:`EncoderConfig` of a checkpoint's ``config["model"]``.
+
+    Checkpoints written before the ``anchor`` field decoded offsets from the last position, so
+    a missing ``anchor`` means ``"last"`` (not today's default).
+    """
+    return EncoderConfig(**{"anchor": "last", **data})  # type: ignore[arg-type]
 
 
 def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
@@ -98,16 +121,39 @@ def _scale_states(x: Tensor) -> Tensor:
     return x / scale
 
 
+def _last_one_hot(states: Tensor, mask: Tensor) -> Tensor:
+    """(..., T) one-hot of the last valid step (all zeros where none is valid)."""
+    m = mask.to(states.dtype)
+    steps = torch.arange(1, m.shape[-1] + 1, dtype=states.dtype, device=states.device)
+    w = m * steps
+    return (w == w.amax(dim=-1, keepdim=True)).to(states.dtype) * m
+
+
 def last_observed_xy(states: Tensor, mask: Tensor) -> Tensor:
     """(..., T, >=2) states and (..., T) mask -> (..., 2) position at the last valid step.
 
     Zeros where no step is valid. Uses a one-hot weighting (no gather, no boolean indexing).
     """
-    m = mask.to(states.dtype)
-    steps = torch.arange(1, m.shape[-1] + 1, dtype=states.dtype, device=states.device)
-    w = m * steps
-    last = (w == w.amax(dim=-1, keepdim=True)).to(states.dtype) * m
+    last = _last_one_hot(states, mask)
     return (states[..., :2] * last[..., None]).sum(dim=-2)
+
+
+def last_observed_state(states: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """The last valid step of every history and its time.
+
+    Args:
+        states: (..., T, 6) [x, y, cos, sin, vx, vy], metres, m/s (ego frame); step i at time
+            (i - T + 1) * DT seconds (the last step is t = 0).
+        mask: (..., T) valid steps.
+
+    Returns:
+        ``(state (..., 6), tau (...))``: the state at the last valid step and its time in
+        seconds (<= 0); zeros where no step is valid.
+    """
+    last = _last_one_hot(states, mask)
+    T = states.shape[-2]
+    t = (torch.arange(T, dtype=states.dtype, device=states.device) - (T - 1)) * DT
+    return (states * last[..., None]).sum(dim=-2), (last * t).sum(dim=-1)
 
 
 class GlobalAttentionBlock(nn.Module):
@@ -234,15 +280,43 @@ class SeqMVNDecoder(nn.Module):
         self.trunk = nn.Sequential(nn.Linear(d, d), nn.ReLU())
         self.traj_head = nn.Linear(d, cfg.steps * 5)
         self.logit_head = nn.Linear(d, 1)
+        if cfg.anchor == "cv":
+            # start at the anchor: small residuals, sigma about 1 m, rho about 0
+            with torch.no_grad():
+                self.traj_head.weight.mul_(0.1)
+                self.traj_head.bias.zero_()
 
-    def forward(self, agent_tokens: Tensor, last_xy: Tensor) -> dict[str, Tensor]:
-        """agent_tokens (B, A, d); last_xy (B, A, 2) metres -> dict of SeqMVN tensors."""
+    def forward(self, agent_tokens: Tensor, last: Tensor, tau: Tensor) -> dict[str, Tensor]:
+        """SeqMVN tensors of every agent and mode.
+
+        Args:
+            agent_tokens: (B, A, d).
+            last: (B, A, 6) [x, y, cos, sin, vx, vy] of the last observed step, metres, m/s
+                (ego frame).
+            tau: (B, A) time of that step, s (<= 0).
+
+        Returns:
+            ``mu`` / ``sigma`` (B, A, M, T_f, 2) metres (ego frame), ``rho`` (B, A, M, T_f),
+            ``logits`` / ``probs`` (B, A, M).
+        """
         B, A, _ = agent_tokens.shape
         M, T = self.cfg.modes, self.cfg.steps
         h = self.trunk(agent_tokens[:, :, None, :] + self.mode_emb)  # (B, A, M, d)
         raw = self.traj_head(h).reshape(B, A, M, T, 5)
         logits = self.logit_head(h)[..., 0]  # (B, A, M)
-        mu = raw[..., 0:2] * self.cfg.offset_scale + last_xy[:, :, None, None, :]
+        off = raw[..., 0:2] * self.cfg.offset_scale  # (B, A, M, T, 2)
+        xy = last[:, :, None, None, 0:2]
+        if self.cfg.anchor == "last":
+            mu = off + xy
+        else:
+            t = torch.arange(1, T + 1, dtype=raw.dtype, device=raw.device) * DT  # (T,)
+            horizon = t - tau[:, :, None]  # (B, A, T) seconds since the last observation
+            cv = last[:, :, None, 4:6] * horizon[..., None]  # (B, A, T, 2)
+            c, s = last[:, :, None, None, 2], last[:, :, None, None, 3]
+            rot = torch.stack(
+                (c * off[..., 0] - s * off[..., 1], s * off[..., 0] + c * off[..., 1]), dim=-1
+            )
+            mu = xy + cv[:, :, None] + rot
         sigma = torch.exp(torch.clamp(raw[..., 2:4], -4.0, 4.0))
         rho = 0.99 * torch.tanh(raw[..., 4])
         return {
@@ -271,8 +345,8 @@ class Predictor(nn.Module):
     def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         tokens, context, _ = self.encoder(batch)
         A = batch["agents"].shape[1]
-        last_xy = last_observed_xy(batch["agents"], batch["agents_mask"])
-        out = self.decoder(tokens[:, 1 : 1 + A], last_xy)
+        last, tau = last_observed_state(batch["agents"], batch["agents_mask"])
+        out = self.decoder(tokens[:, 1 : 1 + A], last, tau)
         out["context"] = context
         return out
 

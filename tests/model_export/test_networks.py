@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import time
 from pathlib import Path
@@ -19,10 +20,12 @@ from model_export.networks import (  # noqa: E402
     OnnxPredictor,
     Predictor,
     count_parameters,
+    encoder_config_from_dict,
     last_observed_xy,
 )
-from riskmap.context import DrivingContext  # noqa: E402
+from riskmap.context import HISTORY_T, DrivingContext  # noqa: E402
 from riskmap.features import featurize, stack_features  # noqa: E402
+from riskmap.prediction import constant_velocity_from_states  # noqa: E402
 from riskmap.synthetic import straight_road  # noqa: E402
 
 SMALL = EncoderConfig(d_model=32, heads=4, layers=2, ffn_dim=32, modes=3, steps=30)
@@ -142,7 +145,7 @@ def test_default_config_on_featurized_contexts() -> None:
     assert all(torch.isfinite(v).all() for v in out.values())
 
 
-def test_mu_is_offset_from_last_observed_position() -> None:
+def test_mu_is_offset_from_last_observed_position_with_the_last_anchor() -> None:
     batch = make_batch(2, 5, 4, seed=3)
     last = last_observed_xy(batch["agents"], batch["agents_mask"])
     # reference with plain python loops
@@ -151,12 +154,54 @@ def test_mu_is_offset_from_last_observed_position() -> None:
             idx = np.flatnonzero(batch["agents_mask"][b, a].numpy())
             want = batch["agents"][b, a, idx[-1], :2] if idx.size else torch.zeros(2)
             torch.testing.assert_close(last[b, a], want)
-    model = Predictor(SMALL).eval()
+    model = Predictor(dataclasses.replace(SMALL, anchor="last")).eval()
     for p in model.decoder.traj_head.parameters():
         torch.nn.init.zeros_(p)
     with torch.no_grad():
         mu = model(batch)["mu"]
     torch.testing.assert_close(mu, last[:, :, None, None, :].expand_as(mu))
+
+
+def test_cv_anchor_starts_at_the_constant_velocity_baseline() -> None:
+    """Zero residuals give riskmap's constant-velocity mean (horizon from the last observed
+    step, which may be before t = 0); a residual is taken in the agent's heading frame."""
+    batch = make_batch(2, 5, 4, seed=4)
+    model = Predictor(SMALL).eval()
+    assert model.cfg.anchor == "cv"
+    for p in model.decoder.traj_head.parameters():
+        torch.nn.init.zeros_(p)
+    with torch.no_grad():
+        mu = model(batch)["mu"]
+    for b in range(2):
+        for a in range(5):
+            idx = np.flatnonzero(batch["agents_mask"][b, a].numpy())
+            if not idx.size:
+                continue
+            st = batch["agents"][b, a, idx[-1]].numpy().astype(np.float64)
+            current = np.array([[st[0], st[1], np.arctan2(st[3], st[2]), st[4], st[5]]])
+            cv = constant_velocity_from_states(current, HISTORY_T[idx[-1:]], np.array([True]))
+            for m in range(3):
+                np.testing.assert_allclose(mu[b, a, m].numpy(), cv.mu[0, 0], atol=1e-4)
+    # a forward residual of 1 unit moves every step offset_scale metres along the heading
+    with torch.no_grad():
+        model.decoder.traj_head.bias.view(30, 5)[:, 0] = 1.0
+        moved = model(batch)["mu"]
+    heading = batch["agents"][:, :, None, None, -1, 2:4]  # (B, A, 1, 1, 2) at t = 0
+    at_now = batch["agents_mask"][:, :, -1]  # agents whose last valid step is t = 0
+    assert at_now.sum() >= 2
+    torch.testing.assert_close(
+        (moved - mu)[at_now],
+        (heading * SMALL.offset_scale).expand_as(mu)[at_now],
+        atol=1e-4,
+        rtol=0,
+    )
+
+
+def test_checkpoints_without_anchor_load_as_last() -> None:
+    assert encoder_config_from_dict({"d_model": 32, "heads": 4}).anchor == "last"
+    assert encoder_config_from_dict({"anchor": "cv"}).anchor == "cv"
+    with pytest.raises(ValueError, match="anchor"):
+        EncoderConfig(anchor="agent")
 
 
 def test_padding_does_not_change_real_outputs(model: Predictor) -> None:
