@@ -442,6 +442,7 @@ class PlanningRuntime:
         self.warmup_ms: list[float] = []
         self.warmup_error: str | None = None
         self._ready = threading.Event()
+        self._closed = threading.Event()  # set by close(): a warm-up still running stops
 
     # -- life cycle -------------------------------------------------------------------------
     @property
@@ -454,10 +455,16 @@ class PlanningRuntime:
         logger.info("model loaded: %s (%s)", self.model.ref, self.model.kind)
 
     def warm_up(self) -> None:
-        """Run ``warmup_runs`` real plans (both encodings) and then mark the runtime ready."""
+        """Run ``warmup_runs`` real plans (both encodings) and then mark the runtime ready.
+
+        Stops early, without marking ready, once :meth:`close` was called (the server shut down
+        during the warm-up, e.g. because its port could not be bound).
+        """
         doc = warmup_request()
         try:
             for i in range(self.settings.warmup_runs):
+                if self._closed.is_set():
+                    break
                 neg = codecs.JSON if i % 2 == 0 else codecs.MSGPACK
                 raw = codecs.encode(doc, neg.encoding)
                 learn = i > 0 or self.settings.warmup_runs == 1  # the first run is cold
@@ -465,12 +472,19 @@ class PlanningRuntime:
                 self.warmup_ms.append(round(out.timing_ms["total"], 3))
         except Exception as exc:
             self.warmup_error = f"{type(exc).__name__}: {exc}"
-            logger.exception("warm-up failed; the worker stays not ready")
+            if self._closed.is_set():
+                logger.info("warm-up stopped: the worker is shutting down")
+            else:
+                logger.exception("warm-up failed; the worker stays not ready")
+            return
+        if self._closed.is_set():
+            logger.info("warm-up stopped: the worker is shutting down")
             return
         self._ready.set()
         logger.info("warm-up done (%s ms); ready", self.warmup_ms)
 
     def close(self) -> None:
+        self._closed.set()
         self._ready.clear()
         if self.model is not None:
             self.model.close()

@@ -26,6 +26,7 @@ from service.runtime import (
     Inference,
     ModelLoadError,
     OnnxModel,
+    PlanningRuntime,
     SampleRateEstimator,
     load_model,
     register_adapter,
@@ -271,6 +272,18 @@ def test_not_ready_before_the_warm_up() -> None:
     headers = {"content-type": "application/json"}
     r = client.post("/v1/plan", content=orjson.dumps(valid_request()), headers=headers)
     assert r.status_code == 503 and "warming up" in r.json()["detail"]
+
+
+def test_a_warm_up_after_close_never_marks_ready(caplog: pytest.LogCaptureFixture) -> None:
+    """uvicorn runs the lifespan before it binds: when the bind fails it shuts the app down
+    while the warm-up thread still runs, and that thread must not report the worker ready."""
+    runtime = PlanningRuntime(Settings(warmup_runs=2))
+    runtime.load()
+    runtime.close()
+    with caplog.at_level("INFO", logger="service"):
+        runtime.warm_up()
+    assert not runtime.ready and runtime.warmup_ms == []
+    assert "shutting down" in caplog.text and "ready" not in caplog.text.replace("not ready", "")
 
 
 @pytest.fixture
