@@ -26,8 +26,6 @@ import argparse
 import contextlib
 import json
 import os
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -35,12 +33,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import httpx
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from clients import sumo_loop as sl  # noqa: E402
+from clients.local_service import LocalService  # noqa: E402
 
 GOALS = {
     "red_light_violations": 0,  # none
@@ -53,48 +50,8 @@ BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 # ---------------------------------------------------------------------------------------------
 # Services
 # ---------------------------------------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def start_service(env_overrides: dict[str, str], log: Path) -> tuple[subprocess.Popen[bytes], str]:
-    """``python -m service`` on a free loopback port with these ``RISKMAP_*`` settings."""
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RISKMAP_")}
-    env.update(
-        RISKMAP_HOST="127.0.0.1", RISKMAP_PORT=str(port), PYTHONUNBUFFERED="1", **env_overrides
-    )
-    with log.open("wb") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "service"], cwd=ROOT, env=env, stdout=out, stderr=out
-        )
-    return proc, f"http://127.0.0.1:{port}"
-
-
-def wait_ready(proc: subprocess.Popen[bytes], url: str, log: Path, timeout: float = 180.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"service exited with {proc.returncode}:\n{log.read_text()}")
-        try:
-            if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.3)
-    raise RuntimeError(f"service not ready after {timeout} s:\n{log.read_text()}")
-
-
-def stop_service(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+READY_TIMEOUT_S = 180.0  # s to wait for /readyz of each service (clients.local_service)
+STOP_TIMEOUT_S = 15.0  # s from terminate to kill
 
 
 # ---------------------------------------------------------------------------------------------
@@ -226,16 +183,17 @@ def main(argv: list[str] | None = None) -> int:
         empty = Path(tmp) / "no-model"
         empty.mkdir()
         learned_env = {"RISKMAP_MODEL_DIR": args.model_dir} if args.model_dir else {}
-        services = {
-            "learned": start_service(learned_env, Path(tmp) / "learned.log"),
-            "hand-set": start_service({"RISKMAP_MODEL_DIR": str(empty)}, Path(tmp) / "hand.log"),
-        }
+        services: dict[str, LocalService] = {}
         try:
-            for name, (proc, url) in services.items():
-                wait_ready(
-                    proc, url, Path(tmp) / ("learned.log" if name == "learned" else "hand.log")
-                )
-            for name, (_, url) in services.items():
+            # python -m service on free loopback ports, default settings otherwise
+            services["learned"] = LocalService.start(learned_env, log=Path(tmp) / "learned.log")
+            services["hand-set"] = LocalService.start(
+                {"RISKMAP_MODEL_DIR": str(empty)}, log=Path(tmp) / "hand.log"
+            )
+            for svc in services.values():
+                svc.wait_ready(READY_TIMEOUT_S, interval=0.3, request_timeout=2.0)
+            for name, svc in services.items():
+                url = svc.url
                 model = sl.check_service(url)
                 print(
                     f"== {name}: {url}, model {model.get('name')} ({model.get('kind')})", flush=True
@@ -245,8 +203,8 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 drivers[name] = {"episodes": res, "summary": sl.summarize(res), "model": model}
         finally:
-            for proc, _ in services.values():
-                stop_service(proc)
+            for svc in services.values():
+                svc.stop(STOP_TIMEOUT_S)
 
     ref = drivers["sumo"]["episodes"]
     rows: list[tuple[str, dict[str, Any], dict[str, Any] | None]] = []

@@ -23,7 +23,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -38,6 +37,7 @@ import orjson
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from clients.local_service import LocalService  # noqa: E402
 from riskmap.synthetic import LANE_WIDTH, straight_road  # noqa: E402
 
 ORIGIN = (4000.0, -1400.0)
@@ -199,47 +199,30 @@ def bench_request(num_samples: int = 400) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 # The server
 # ---------------------------------------------------------------------------------------------
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class ServerProcess:
-    """``python -m service`` with N workers on a loopback port."""
+    """``python -m service`` with N workers on a loopback port (a :class:`LocalService`)."""
 
     def __init__(self, workers: int, log_dir: Path, extra_env: dict[str, str]) -> None:
         self.workers = workers
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = log_dir / f"service-{workers}w.log"
-        env = {k: v for k, v in os.environ.items() if not k.startswith("RISKMAP_")}
-        env.update(
-            RISKMAP_HOST="127.0.0.1",
-            RISKMAP_PORT=str(self.port),
-            RISKMAP_WORKERS=str(workers),
-            PYTHONUNBUFFERED="1",
-            **extra_env,
+        self.service = LocalService.start(
+            extra_env, log=log_dir / f"service-{workers}w.log", workers=workers
         )
-        with self.log.open("wb") as out:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "service"], cwd=ROOT, env=env, stdout=out, stderr=out
-            )
+        self.port = self.service.port
+        self.url = self.service.url
+        self.log = self.service.log
+        self.proc = self.service.proc
 
     def wait_ready(self, timeout: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited:\n{self.log.read_text()}")
-            warm = self.log.read_text(errors="replace").count("warm-up done") >= self.workers
-            if warm and httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:
-                return
-            time.sleep(0.2)
-        raise RuntimeError(f"server not ready:\n{self.log.read_text()}")
+        """Wait until every worker logged its warm-up and ``/readyz`` answers 200."""
+        self.service.wait_ready(
+            timeout,
+            interval=0.2,
+            request_timeout=2.0,
+            condition=lambda: self.service.log_text().count("warm-up done") >= self.workers,
+        )
 
     def worker_pids(self) -> list[int]:
+        """The uvicorn worker processes (the service process itself with one worker)."""
         if self.workers == 1:
             return [self.proc.pid]
         pids = []
@@ -257,12 +240,8 @@ class ServerProcess:
         return sorted(pids)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+        """Terminate the service, kill it after 15 s."""
+        self.service.stop(timeout=15.0)
 
 
 def rss_mb(pid: int) -> float:

@@ -8,7 +8,6 @@ with one warm-up plan and a 10 s budget, so that a busy machine does not degrade
 from __future__ import annotations
 
 import importlib.util
-import subprocess
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -38,7 +37,7 @@ helpers = _load_helpers()
 @pytest.fixture(scope="session")
 def start_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[..., Any]]:
     """``start_server(**env) -> service_helpers.Server``; every server stops with the session."""
-    procs: list[subprocess.Popen[bytes]] = []
+    servers: list[Any] = []
     empty_model = tmp_path_factory.mktemp("no-model")
 
     def _start(**env: str) -> Any:
@@ -48,16 +47,14 @@ def start_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[
             "RISKMAP_BUDGET_MS": "10000",
             **env,
         }
-        log = tmp_path_factory.mktemp("server") / "server.log"
-        proc, port = helpers.launch(settings, log)
-        procs.append(proc)
-        url = f"http://127.0.0.1:{port}"
-        helpers.wait_ready(proc, url, log)
-        return helpers.Server(url, port, proc, log)
+        server = helpers.start(settings, tmp_path_factory.mktemp("server") / "server.log")
+        servers.append(server)
+        server.wait_ready(helpers.READY_TIMEOUT_S)
+        return server
 
     yield _start
-    for p in procs:
-        helpers.stop(p)
+    for server in servers:
+        server.stop()
 
 
 @pytest.fixture(scope="session")

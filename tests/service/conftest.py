@@ -2,28 +2,25 @@
 
 from __future__ import annotations
 
-import subprocess
 from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from service_helpers import Server, launch, stop, wait_ready
+from service_helpers import READY_TIMEOUT_S, Server, start
 
 
 @pytest.fixture(scope="module")
 def start_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     """A factory ``start_server(cli=False, **env) -> Server`` (``cli``: through ``riskmap
     serve`` rather than ``python -m service``); every server it starts stops with the module."""
-    procs: list[subprocess.Popen[bytes]] = []
+    servers: list[Server] = []
 
     def _start(cli: bool = False, **env: str) -> Server:
-        log = tmp_path_factory.mktemp("server") / "server.log"
-        proc, port = launch(env, log, cli=cli)
-        procs.append(proc)
-        url = f"http://127.0.0.1:{port}"
-        wait_ready(proc, url, log)
-        return Server(url, port, proc, log)
+        server = start(env, tmp_path_factory.mktemp("server") / "server.log", cli=cli)
+        servers.append(server)
+        server.wait_ready(READY_TIMEOUT_S)
+        return server
 
     yield _start
-    for p in procs:
-        stop(p)
+    for server in servers:
+        server.stop()

@@ -1,17 +1,14 @@
 """Helpers of the service tests: real uvicorn servers in subprocesses, plan-v1 requests.
 
-Each server is started with ``python -m service`` (``service.main.serve``) on a free loopback
-port with its own ``RISKMAP_*`` environment, and is ready once ``/readyz`` answers 200.
+Each server is a :class:`clients.local_service.LocalService`: ``python -m service``
+(``service.main.serve``) on a free loopback port with its own ``RISKMAP_*`` environment and one
+worker, ready once ``/readyz`` answers 200. ``free_port``, ``launch``, ``wait_ready`` and ``stop``
+are thin wrappers of that module with the tests' defaults (one worker, a 40 s wait, 10 s to stop).
 """
 
 from __future__ import annotations
 
-import os
-import socket
 import subprocess
-import sys
-import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,33 +16,31 @@ import httpx
 import msgpack
 import orjson
 
+from clients import local_service
+from clients.local_service import LocalService
+from clients.local_service import free_port as free_port  # re-exported
 from riskmap.synthetic import LANE_WIDTH, straight_road
 
 ROOT = Path(__file__).resolve().parents[2]
 JSON_CT = {"content-type": "application/json"}
 MSGPACK_CT = {"content-type": "application/msgpack"}
+TEST_WORKERS = 1
+READY_TIMEOUT_S = 40.0
+STOP_TIMEOUT_S = 10.0
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@dataclass
-class Server:
-    """A running service process."""
-
-    url: str
-    port: int
-    proc: subprocess.Popen[bytes]
-    log: Path
-
-    def log_text(self) -> str:
-        return self.log.read_text(errors="replace")
+class Server(LocalService):
+    """A running service process (``url``, ``port``, ``proc``, ``log``) with an httpx client."""
 
     def client(self, **kwargs: Any) -> httpx.Client:
+        """An ``httpx.Client`` on the server's URL (30 s timeout)."""
         return httpx.Client(base_url=self.url, timeout=30.0, **kwargs)
+
+
+def start(env_overrides: dict[str, str], log: Path, cli: bool = False) -> Server:
+    """A started (not yet ready) :class:`Server`: one worker, these settings, output to ``log``;
+    through ``riskmap serve`` where ``cli``."""
+    return Server.start(env_overrides, log=log, cli=cli, workers=TEST_WORKERS)
 
 
 def launch(
@@ -53,50 +48,20 @@ def launch(
 ) -> tuple[subprocess.Popen[bytes], int]:
     """Start ``python -m service`` (or ``riskmap serve`` where ``cli``) with these settings;
     returns the process and its port."""
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RISKMAP_")}
-    env.update(
-        RISKMAP_HOST="127.0.0.1",
-        RISKMAP_PORT=str(port),
-        RISKMAP_WORKERS="1",
-        PYTHONUNBUFFERED="1",
-        **env_overrides,
-    )
-    with log.open("wb") as out:
-        cmd = [sys.executable, "-m", "service"]
-        if cli:
-            cmd = [sys.executable, "-m", "riskmap.cli", "serve", "--host", "127.0.0.1"]
-            cmd += ["--port", str(port), "--workers", "1"]
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=out)
-    return proc, port
+    server = start(env_overrides, log, cli=cli)
+    return server.proc, server.port
 
 
-def wait_ready(proc: subprocess.Popen[bytes], url: str, log: Path, timeout: float = 40.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}:\n{log.read_text()}")
-        try:
-            r = httpx.get(f"{url}/readyz", timeout=1.0)
-        except httpx.TransportError:
-            pass
-        else:
-            if r.status_code == 200:
-                return
-            if "warm-up failed" in r.text:
-                raise RuntimeError(f"server warm-up failed:\n{log.read_text()}")
-        time.sleep(0.1)
-    raise RuntimeError(f"server not ready after {timeout} s:\n{log.read_text()}")
+def wait_ready(
+    proc: subprocess.Popen[bytes], url: str, log: Path, timeout: float = READY_TIMEOUT_S
+) -> None:
+    """Wait until ``{url}/readyz`` answers 200; RuntimeError (with the log) otherwise."""
+    local_service.wait_ready(proc, url, log, timeout)
 
 
 def stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+    """Terminate the server, kill it after 10 s."""
+    local_service.stop_process(proc, STOP_TIMEOUT_S)
 
 
 # ---------------------------------------------------------------------------------------------
