@@ -38,6 +38,11 @@ STOP_LINE_MIN_FACING = 0.5  # cos of the largest angle between the ego heading a
 GATE_SIGMAS = 3.5  # agent Gaussians are ignored beyond this many sigmas from the footprint
 RED, YELLOW = 0, 1  # LIGHT_STATES codes
 STOP_DECEL = {RED: 6.0, YELLOW: 3.0}  # m/s^2: a line is binding when the ego can stop before it
+# a binding line excludes samples whose front comes nearer than this (or, for an ego already
+# nearer, that move its front on by more than STOP_LINE_CREEP_M): a stopped ego waits short of
+# the line instead of creeping onto it cycle after cycle
+STOP_LINE_BUFFER_M = 0.3
+STOP_LINE_CREEP_M = 0.02
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(6)  # 6 nodes: ~0.006 from 8 nodes
 PRUNE_Z = 3.3  # a polygon farther than this many sigmas (whitened) holds < 5e-4
 FAR_EDGE_Z = 6.0  # beyond this the radial integrand is 1 to within 1.5e-8
@@ -122,8 +127,12 @@ def light_distance(
     ego's front at t = 0, or turned more than 60 degrees from facing it, are ignored. A line binds
     (its crossing
     is a hard constraint) when the ego can stop before it at ``STOP_DECEL`` for its colour;
-    ``crosses`` is True for samples that cross a binding line or end closer to it than they
-    can stop from their final speed (committing the next cycle to a violation).
+    ``crosses`` is True for samples that cross a binding line, bring the front within
+    ``STOP_LINE_BUFFER_M`` of it (an ego already that near: move the front on by more than
+    ``STOP_LINE_CREEP_M``), or end closer to that buffer than they can stop from their final
+    speed (committing the next cycle to a violation). The buffer keeps a stopped ego from
+    creeping onto the line over many cycles (each replanned stop covers a little ground) and
+    absorbs centimetres of disagreement between the planner's box and the vehicle's.
 
     Args:
         xy: (S, T, 2) ego centres; yaw: (S, T) rad (ego frame); speed: (S, T) m/s.
@@ -166,10 +175,14 @@ def light_distance(
         d_tl = np.where(on_way, np.minimum(d_tl, delta), d_tl)
         decel = STOP_DECEL[int(state)]
         if side0 > v0**2 / (2 * decel):  # the ego can still stop: the line binds
-            # crossing within the horizon, or ending too fast to stop before the line
+            # crossing within the horizon, entering the buffer (or, inside it, creeping on),
+            # or ending too fast to stop before the buffer
+            floor = min(STOP_LINE_BUFFER_M, side0 - STOP_LINE_CREEP_M)
+            enters = np.any(on_way & (delta < floor), axis=1)
             v_end = speed[:, -1]
-            too_fast = on_way[:, -1] & (delta[:, -1] >= 0) & (delta[:, -1] < v_end**2 / (2 * decel))
-            crosses |= crossed[:, -1] | too_fast
+            room = delta[:, -1] - max(floor, 0.0)
+            too_fast = on_way[:, -1] & (delta[:, -1] >= 0) & (room < v_end**2 / (2 * decel))
+            crosses |= crossed[:, -1] | enters | too_fast
     return d_tl, crosses
 
 

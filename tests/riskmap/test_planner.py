@@ -57,6 +57,21 @@ def test_red_light_stops_before_the_line_green_drives_through() -> None:
     assert green[-1, 1] + 2.4 > 30.0
 
 
+@pytest.mark.parametrize("gap", [0.15, 0.6, 3.0])
+def test_a_slow_ego_at_a_red_line_waits_short_of_it(gap: float) -> None:
+    """A stopping ego's replanned stops must not creep it onto a red line cycle after cycle:
+    from nearer than the buffer it moves at most STOP_LINE_CREEP_M, from farther it stops at
+    least STOP_LINE_BUFFER_M short."""
+    from riskmap.measurements import STOP_LINE_BUFFER_M, STOP_LINE_CREEP_M
+
+    line = 2.4 + gap  # the ego's front is at x = 2.4
+    traj = _ego_traj(straight_road(lanes=3, ego_lane=1, ego_speed=0.3, lights=[(line, "red")]))
+    remaining = line - (traj[:, 1] + 2.4)
+    assert remaining.min() >= min(STOP_LINE_BUFFER_M, gap - STOP_LINE_CREEP_M) - 1e-6
+    green = _ego_traj(straight_road(lanes=3, ego_lane=1, ego_speed=0.3, lights=[(line, "green")]))
+    assert green[-1, 1] + 2.4 > line  # the buffer binds red lines only
+
+
 def test_slow_lead_vehicle_is_not_hit() -> None:
     doc = straight_road(lanes=1, ego_speed=12.0, agents=[{"x": 18.0, "y": 0.0, "vx": 4.0}])
     traj = _ego_traj(doc)
