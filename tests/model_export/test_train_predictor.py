@@ -81,7 +81,9 @@ def test_tiny_run_writes_its_files_and_the_loss_falls(reference: Path) -> None:
         np.mean([losses[s] for s in (1, 2, 3)]),
         np.mean([losses[s] for s in (10, 11, 12)]),
     )
-    assert last < 0.7 * first, (first, last)
+    # the CV-anchored decoder starts near the baseline, so 12 tiny steps cut the loss by ~30 %
+    # (the old ego-frame offsets started far off and fell faster from there)
+    assert last < 0.85 * first, (first, last)
     summary = json.loads((reference / "summary.json").read_text())
     assert summary["steps"] == 12 and summary["steps_per_epoch"] == 6
     fv = summary["final_val"]
