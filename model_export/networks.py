@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from riskmap.contract import DT
 from riskmap.features import MAP_TYPES, POSITION_SCALE, SPEED_SCALE
 
 NUM_AGENT_TYPES = 4
@@ -54,8 +55,6 @@ NUM_MAP_TYPES = len(MAP_TYPES)
 SIZE_SCALE = 5.0  # m, agent length / width
 MASK_VALUE = -1e4  # additive attention mask for padded keys (finite: no NaN, exp underflows to 0)
 ANCHORS: tuple[str, ...] = ("cv", "last")
-DT = 0.1  # s, the history and future step
-HISTORY_STEPS = 16  # history steps at t = -1.5 ... 0 s
 
 INPUT_KEYS: tuple[str, ...] = (
     "ego",
@@ -121,23 +120,6 @@ def _scale_states(x: Tensor) -> Tensor:
     return x / scale
 
 
-def _last_one_hot(states: Tensor, mask: Tensor) -> Tensor:
-    """(..., T) one-hot of the last valid step (all zeros where none is valid)."""
-    m = mask.to(states.dtype)
-    steps = torch.arange(1, m.shape[-1] + 1, dtype=states.dtype, device=states.device)
-    w = m * steps
-    return (w == w.amax(dim=-1, keepdim=True)).to(states.dtype) * m
-
-
-def last_observed_xy(states: Tensor, mask: Tensor) -> Tensor:
-    """(..., T, >=2) states and (..., T) mask -> (..., 2) position at the last valid step.
-
-    Zeros where no step is valid. Uses a one-hot weighting (no gather, no boolean indexing).
-    """
-    last = _last_one_hot(states, mask)
-    return (states[..., :2] * last[..., None]).sum(dim=-2)
-
-
 def last_observed_state(states: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
     """The last valid step of every history and its time.
 
@@ -150,7 +132,11 @@ def last_observed_state(states: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         ``(state (..., 6), tau (...))``: the state at the last valid step and its time in
         seconds (<= 0); zeros where no step is valid.
     """
-    last = _last_one_hot(states, mask)
+    m = mask.to(states.dtype)
+    steps = torch.arange(1, m.shape[-1] + 1, dtype=states.dtype, device=states.device)
+    w = m * steps
+    # one-hot of the last valid step (no gather, no boolean indexing), zeros where none is
+    last = (w == w.amax(dim=-1, keepdim=True)).to(states.dtype) * m
     T = states.shape[-2]
     t = (torch.arange(T, dtype=states.dtype, device=states.device) - (T - 1)) * DT
     return (states * last[..., None]).sum(dim=-2), (last * t).sum(dim=-1)

@@ -472,11 +472,9 @@ class PlanningRuntime:
                 self.warmup_ms.append(round(out.timing_ms["total"], 3))
         except Exception as exc:
             self.warmup_error = f"{type(exc).__name__}: {exc}"
-            if self._closed.is_set():
-                logger.info("warm-up stopped: the worker is shutting down")
-            else:
+            if not self._closed.is_set():
                 logger.exception("warm-up failed; the worker stays not ready")
-            return
+                return
         if self._closed.is_set():
             logger.info("warm-up stopped: the worker is shutting down")
             return

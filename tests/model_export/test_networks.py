@@ -21,7 +21,7 @@ from model_export.networks import (  # noqa: E402
     Predictor,
     count_parameters,
     encoder_config_from_dict,
-    last_observed_xy,
+    last_observed_state,
 )
 from riskmap.context import HISTORY_T, DrivingContext  # noqa: E402
 from riskmap.features import featurize, stack_features  # noqa: E402
@@ -147,7 +147,7 @@ def test_default_config_on_featurized_contexts() -> None:
 
 def test_mu_is_offset_from_last_observed_position_with_the_last_anchor() -> None:
     batch = make_batch(2, 5, 4, seed=3)
-    last = last_observed_xy(batch["agents"], batch["agents_mask"])
+    last = last_observed_state(batch["agents"], batch["agents_mask"])[0][..., :2]
     # reference with plain python loops
     for b in range(2):
         for a in range(5):
