@@ -96,14 +96,20 @@ class Lattice:
 # Closed forms
 # --------------------------------------------------------------------------------------------
 def quintic_coefficients(
-    x0: float, v0: float, a0: float, x_end: NDArrayF64, T: float
+    x0: float, v0: float, a0: float, x_end: NDArrayF64, T: float | NDArrayF64
 ) -> NDArrayF64:
     """Quintic x(t) = sum c_i t^i from (x0, v0, a0) at 0 to (x_end, 0, 0) at T.
 
     Args:
-        x_end: (n,) end positions. Returns: (n, 6) coefficients c0..c5.
+        x_end: (n,) end positions; T: end time (s), a scalar or an array broadcasting with
+            ``x_end`` (e.g. (k, 1) for k end times).
+
+    Returns:
+        (..., 6) coefficients c0..c5, ``...`` the broadcast shape of x_end and T ((n,) for a
+        scalar T).
     """
     x_end = np.asarray(x_end, dtype=np.float64)
+    T = np.asarray(T, dtype=np.float64)
     c0, c1, c2 = x0, v0, a0 / 2.0
     # residuals of the end conditions after the known terms
     r0 = x_end - (c0 + c1 * T + c2 * T**2)
@@ -113,8 +119,9 @@ def quintic_coefficients(
     c3 = (10 * r0 - 4 * r1 * T + 0.5 * r2 * T2) / T3
     c4 = (-15 * r0 + 7 * r1 * T - r2 * T2) / T4
     c5 = (6 * r0 - 3 * r1 * T + 0.5 * r2 * T2) / T5
-    n = len(x_end)
-    return np.stack((np.full(n, c0), np.full(n, c1), np.full(n, c2), c3, c4, c5), axis=-1)
+    c3, c4, c5 = np.broadcast_arrays(c3, c4, c5)
+    known = [np.full(c3.shape, c) for c in (c0, c1, c2)]
+    return np.stack((*known, c3, c4, c5), axis=-1)
 
 
 def quartic_coefficients(
@@ -163,17 +170,19 @@ def lateral_profiles(
     Returns:
         d, d_dot, d_ddot, each (n_d, n_long, 31) on ``T_GRID``.
     """
-    n_d, n_long, m = len(offsets), len(t_end), len(T_GRID)
-    out = [np.empty((n_d, n_long, m)) for _ in range(3)]
-    for te in np.unique(t_end):
-        cols = np.flatnonzero(t_end == te)
-        coef = quintic_coefficients(d0, d0_dot, d0_ddot, offsets, float(te))
-        x, xd, xdd = poly_eval(coef, np.minimum(T_GRID, te))
-        held = te < T_GRID
-        xd, xdd = np.where(held, 0.0, xd), np.where(held, 0.0, xdd)
-        for o, val in zip(out, (x, xd, xdd), strict=True):
-            o[:, cols] = val[:, None, :]
-    return out[0], out[1], out[2]
+    ends, which = np.unique(t_end, return_inverse=True)
+    # one quintic family per distinct end time: coefficients (n_ends, n_d, 6)
+    coef = quintic_coefficients(d0, d0_dot, d0_ddot, offsets[None, :], ends[:, None])
+    t = np.minimum(T_GRID[None, :], ends[:, None])  # (n_ends, 31)
+    tp = t[..., None] ** np.arange(6)  # (n_ends, 31, 6)
+    k = np.arange(6)
+    held = (ends[:, None] < T_GRID[None, :])[:, None, :]  # (n_ends, 1, 31)
+    x = np.einsum("etk,edk->edt", tp, coef)
+    xd = np.where(held, 0.0, np.einsum("etk,edk->edt", tp[..., :5], coef[..., 1:] * k[1:]))
+    xdd = np.einsum("etk,edk->edt", tp[..., :4], coef[..., 2:] * (k[2:] * (k[2:] - 1)))
+    xdd = np.where(held, 0.0, xdd)
+    d, d_dot, d_ddot = (v[which].transpose(1, 0, 2) for v in (x, xd, xdd))
+    return d, d_dot, d_ddot
 
 
 def grid_sizes(num_samples: int, num_routes: int, cfg: LatticeConfig) -> tuple[int, int]:
@@ -195,8 +204,7 @@ def frenet_start(
     Returns:
         s0, s0_dot, s0_ddot, d0, d0_dot, d0_ddot (m, m/s, m/s^2).
     """
-    s_arr, d_arr = ref.project_brute(np.zeros((1, 2)))
-    s0, d0 = float(s_arr[0]), float(d_arr[0])
+    s0, d0 = ref.origin_frenet
     _, _, h, k = ref.interpolate(np.array([s0]))
     th, kr = float(h[0]), float(k[0])
     one = max(1.0 - kr * d0, 0.2)
@@ -234,13 +242,32 @@ def frenet_to_cartesian(
         xy (n, m, 2), yaw (n, m), v (n, m), a (n, m) tangential, curvature (n, m).
     """
     x_r, y_r, th, kr = ref.interpolate(s)
+    return _cartesian(x_r, y_r, th, kr, s_d, s_dd, d, d_d, d_dd, yaw0)
+
+
+def _cartesian(
+    x_r: NDArrayF64,
+    y_r: NDArrayF64,
+    th: NDArrayF64,
+    kr: NDArrayF64,
+    s_d: NDArrayF64,
+    s_dd: NDArrayF64,
+    d: NDArrayF64,
+    d_d: NDArrayF64,
+    d_dd: NDArrayF64,
+    yaw0: float,
+) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64]:
+    """:func:`frenet_to_cartesian` given the reference state at the points' arc lengths
+    (x_r, y_r m, heading th rad, curvature kr 1/m); all arrays broadcast to one shape (..., m),
+    time last. Returns xy (..., m, 2), yaw, v, a, curvature (..., m)."""
+    shape = np.broadcast_shapes(th.shape, d.shape, s_d.shape, d_d.shape)
     c, sn = np.cos(th), np.sin(th)
-    xy = np.stack((x_r - d * sn, y_r + d * c), axis=-1)
+    xy = np.stack(np.broadcast_arrays(x_r - d * sn, y_r + d * c), axis=-1)
     one = 1.0 - kr * d
     vt, vn = s_d * one, d_d
     at = s_dd * one - 2 * kr * s_d * d_d
     an = d_dd + kr * s_d**2 * one
-    v = np.hypot(vt, vn)
+    v = np.broadcast_to(np.hypot(vt, vn), shape)
     moving = v > 1e-3
     yaw = np.where(moving, th + np.arctan2(vn, vt), yaw0)
     cols = np.arange(yaw.shape[-1])
@@ -301,13 +328,18 @@ def sample_lattice(
         held = t[None, :] > t_end[:, None]
         s_d = np.where(held, 0.0, s_d)
         s_dd = np.where(held, 0.0, s_dd)
-        # all pairs (lateral i, longitudinal j) -> (n_d * n_long, 31)
-        shape = (n_d, n_long, len(t))
-        dd, dd_d, dd_dd = (x.reshape(-1, len(t)) for x in (d, d_d, d_dd))
-        ss, ss_d, ss_dd = (
-            np.broadcast_to(x[None], shape).reshape(-1, len(t)) for x in (s, s_d, s_dd)
+        # all pairs (lateral i, longitudinal j): (n_d, n_long, 31), flattened to (n_d * n_long, 31);
+        # the reference line is read once per longitudinal profile (s does not depend on i)
+        m = len(t)
+        x_r, y_r, th, kr = ref.interpolate(s)  # (n_long, 31)
+        xy, yaw, v, a, curv = (
+            x.reshape(n_d * n_long, m, *x.shape[3:])
+            for x in _cartesian(x_r, y_r, th, kr, s_d, s_dd, d, d_d, d_dd, 0.0)
         )
-        xy, yaw, v, a, curv = frenet_to_cartesian(ref, ss, ss_d, ss_dd, dd, dd_d, dd_dd)
+        dd = d.reshape(-1, m)
+        ss = np.broadcast_to(s, (n_d, n_long, m)).reshape(-1, m)
+        ss_d = np.broadcast_to(s_d, (n_d, n_long, m)).reshape(-1, m)
+        th_all = np.broadcast_to(th, (n_d, n_long, m)).reshape(-1, m)
         jerk = np.empty_like(a)
         jerk[:, 1:] = np.diff(a, axis=1) / DT
         jerk[:, 0] = jerk[:, 1]
@@ -330,10 +362,7 @@ def sample_lattice(
         )
         direction_ok = np.all(ss_d[:, 1:] >= -0.2, axis=1) & np.all(
             (v[:, 1:] < 0.01)
-            | (
-                np.abs(wrap_angle(yaw[:, 1:] - ref.interpolate(ss[:, 1:])[2]))
-                <= cfg.max_heading_dev
-            ),
+            | (np.abs(wrap_angle(yaw[:, 1:] - th_all[:, 1:])) <= cfg.max_heading_dev),
             axis=1,
         )
         excess = np.where(direction_ok, excess, np.inf)  # reversing / crabbing: never

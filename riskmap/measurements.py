@@ -20,6 +20,7 @@ For S lattice samples and T = 30 steps:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +30,7 @@ from riskmap.geometry.footprint import CircleFootprint
 from riskmap.geometry.polygon import pad_polygons, signed_distance
 from riskmap.lattice import Lattice
 from riskmap.prediction import Prediction
-from riskmap.types import NDArrayBool, NDArrayF64
+from riskmap.types import NDArrayBool, NDArrayF32, NDArrayF64
 
 D_SDF_MAX = 3.0  # m (the hand-set risk there is 2 * exp(-6) = 0.005)
 D_TL_NONE = 100.0  # m
@@ -43,9 +44,7 @@ STOP_DECEL = {RED: 6.0, YELLOW: 3.0}  # m/s^2: a line is binding when the ego ca
 # the line instead of creeping onto it cycle after cycle
 STOP_LINE_BUFFER_M = 0.3
 STOP_LINE_CREEP_M = 0.02
-_GL_X, _GL_W = np.polynomial.legendre.leggauss(6)  # 6 nodes: ~0.006 from 8 nodes
-PRUNE_Z = 3.3  # a polygon farther than this many sigmas (whitened) holds < 5e-4
-FAR_EDGE_Z = 6.0  # beyond this the radial integrand is 1 to within 1.5e-8
+PRUNE_Z = 3.3  # a mode this many of its sigmas outside the octagon's bounding box holds < 5e-4
 
 
 @dataclass
@@ -78,8 +77,8 @@ def reference_distance(ctx: DrivingContext, lat: Lattice) -> NDArrayF64:
     travelled = lat.s[:, 1:] - lat.s[:, :1]
     for q, ref in enumerate(ctx.routes):
         rows = np.flatnonzero(lat.route_index != q)
-        s0_q, _ = ref.project_brute(np.zeros((1, 2)))
-        _, d_q = ref.refine(xy[rows], s0_q[0] + travelled[rows], iterations=2)
+        s0_q, _ = ref.origin_frenet
+        _, d_q = ref.refine(xy[rows], s0_q + travelled[rows], iterations=2)
         best[rows] = np.minimum(best[rows], np.abs(d_q))
     return best
 
@@ -102,8 +101,8 @@ def obstacle_distance(
     centre = polys.mean(axis=1)  # (O, 2)
     radius = np.max(np.linalg.norm(polys - centre[:, None], axis=-1), axis=1)  # (O,)
     reach = radius + float(ctx.ego_size[0]) / 2 + fp.radius + D_SDF_MAX
-    dist = np.linalg.norm(xy[:, :, None, :] - centre[None, None], axis=-1)  # (S, T, O)
-    near = dist < reach[None, None]
+    rel = xy.astype(np.float32)[:, :, None, :] - centre.astype(np.float32)[None, None]
+    near = np.sum(rel * rel, axis=-1) < (reach**2).astype(np.float32)  # (S, T, O)
     if skip is not None:
         near &= ~skip[:, None, None]
     s_i, t_i, o_i = np.nonzero(near)
@@ -187,18 +186,54 @@ def light_distance(
 
 
 # --------------------------------------------------------------------------------------------
+# Gaussian mass of a convex polygon: a signed sum of wedge masses, read from one table
+# --------------------------------------------------------------------------------------------
+WEDGE_H_MAX = 6.0  # whitened distance beyond which a wedge's mass is its angle / 2 pi (< 1e-9 off)
+WEDGE_NH, WEDGE_NW = 241, 257  # table nodes in h (0 ... WEDGE_H_MAX) and in w (0 ... 1)
+_WEDGE_PHI_NODES = 4096  # nodes of the cumulative integral behind the table
+
+
+@functools.cache
+def wedge_table() -> NDArrayF32:
+    """Owen's T function, tabulated: (WEDGE_NH, WEDGE_NW) float32.
+
+    Entry (i, j) is T(h_i, u_j) = (1 / 2 pi) * integral from 0 to psi of
+    exp(-h^2 / (2 cos^2 phi)) d phi with psi = arctan(u): the standard-normal mass of the wedge
+    between the rays at angles 0 and psi from the normal of a line at distance h from the
+    origin, *beyond* that line. The angle is mapped to w = u / (1 + u) (w = t / (h + t) for the
+    point at signed distance t along the line from the foot of the normal), so no trigonometry
+    is needed per edge. h_i = i * WEDGE_H_MAX / (WEDGE_NH - 1), w_j = j / (WEDGE_NW - 1); T is
+    odd in w and below 5e-10 beyond ``WEDGE_H_MAX``. Built once (~50 ms) by a trapezoid rule on
+    a grid dense towards psi = pi / 2, where the integrand of a small h changes fastest;
+    bilinear reads are within ~1e-4 of the exact value.
+    """
+    h = np.linspace(0.0, WEDGE_H_MAX, WEDGE_NH)
+    x = np.linspace(0.0, 1.0, _WEDGE_PHI_NODES + 1)
+    phi = 0.5 * np.pi * (1.0 - (1.0 - x) ** 2)  # denser towards pi / 2
+    cos = np.maximum(np.cos(phi), 1e-300)
+    f = np.exp(-0.5 * (h[:, None] / cos[None]) ** 2)  # (NH, nodes)
+    f[0] = 1.0  # h = 0: the whole wedge lies beyond the line
+    steps = 0.5 * (f[:, 1:] + f[:, :-1]) * np.diff(phi)[None]
+    cum = np.concatenate((np.zeros((WEDGE_NH, 1)), np.cumsum(steps, axis=1)), axis=1)
+    w = np.linspace(0.0, 1.0, WEDGE_NW)
+    psi = np.arctan2(w, 1.0 - w)
+    rows = [np.interp(psi, phi, row) for row in cum]  # WEDGE_NH rows of WEDGE_NW
+    return (np.asarray(rows) / (2.0 * np.pi)).astype(np.float32)
+
+
 def gaussian_mass_in_polygons(
     mean: NDArrayF64, cov: NDArrayF64, vertices: NDArrayF64
 ) -> NDArrayF64:
     """Probability mass of bivariate Gaussians inside convex polygons.
 
-    The polygon is whitened with the Gaussian's Cholesky factor, and its mass is the signed sum
-    over edges of the standard-normal mass of the triangle (origin, edge): in polar coordinates
-    (1 / 2 pi) * integral over the edge's angle of (1 - exp(-r(theta)^2 / 2)), r(theta) the
-    distance to the edge's line, integrated with 6-point Gauss-Legendre per edge (within 0.012 of
-    Monte-Carlo on random boxes and covariances; see tests). An edge whose line lies farther than
-    ``FAR_EDGE_Z`` from the origin contributes its angle / 2 pi exactly; polygons beyond a
-    separating edge line ``PRUNE_Z`` whitened units away get 0 without integration.
+    The polygon is whitened with the Gaussian's Cholesky factor. In polar coordinates around
+    the mean, the standard-normal mass of the triangle (origin, edge start, edge end) is the
+    edge's angle / 2 pi minus the mass of the same wedge beyond the edge's line (Owen's T, read
+    from :func:`wedge_table`); the signed angles of a convex polygon's edges add up to 2 pi when
+    it contains the origin and to 0 otherwise, so the polygon's mass is 1 or 0 minus the signed
+    sum of the wedges beyond its edges, and only edges whose line passes within
+    ``WEDGE_H_MAX`` of the origin are read. Within ~1e-4 of Monte-Carlo on random boxes and
+    covariances (see tests); whitened coordinates are float32.
 
     Args:
         mean: (K, 2) means; cov: (K, 2, 2) covariances; vertices: (K, V, 2) convex polygons,
@@ -207,39 +242,79 @@ def gaussian_mass_in_polygons(
     Returns:
         (K,) probabilities in [0, 1].
     """
-    K, V = vertices.shape[:2]
-    l11 = np.sqrt(cov[:, 0, 0])
-    l21 = cov[:, 1, 0] / l11
-    l22 = np.sqrt(np.maximum(cov[:, 1, 1] - l21**2, 1e-12))
-    rel = vertices - mean[:, None, :]
-    z1 = rel[..., 0] / l11[:, None]
-    z2 = (rel[..., 1] - l21[:, None] * z1) / l22[:, None]
+    mean = np.asarray(mean, dtype=np.float64)
+    cov = np.asarray(cov, dtype=np.float64)
+    vertices = np.asarray(vertices, dtype=np.float64)
+    return _polygon_mass(
+        vertices[..., 0] - mean[:, None, 0],
+        vertices[..., 1] - mean[:, None, 1],
+        cov[:, 0, 0],
+        cov[:, 1, 0],
+        cov[:, 1, 1],
+    )
+
+
+def _polygon_mass(
+    rx: NDArrayF64, ry: NDArrayF64, cxx: NDArrayF64, cxy: NDArrayF64, cyy: NDArrayF64
+) -> NDArrayF64:
+    """Mass (K,) of centred Gaussians (covariance entries (K,), m^2) in convex polygons given
+    by their vertices relative to the mean, rx, ry (K, V) counter-clockwise, m."""
+    K, V = rx.shape
+    l11 = np.sqrt(cxx)
+    l21 = cxy / l11
+    l22 = np.sqrt(np.maximum(cyy - l21**2, 1e-12))
+    inv11 = (1.0 / l11).astype(np.float32)[:, None]
+    inv22 = (1.0 / l22).astype(np.float32)[:, None]
+    z1 = rx.astype(np.float32) * inv11
+    z2 = (ry.astype(np.float32) - l21.astype(np.float32)[:, None] * z1) * inv22
     b1, b2 = np.roll(z1, -1, axis=1), np.roll(z2, -1, axis=1)
+    cross = z1 * b2 - z2 * b1  # > 0: the origin lies left of the edge (inside its half plane)
+    inside = np.all(cross >= 0.0, axis=1)
     e1, e2 = b1 - z1, b2 - z2
-    elen = np.hypot(e1, e2)
-    cross = z1 * b2 - z2 * b1
-    real = elen > 1e-9
-    # counter-clockwise polygon: cross < 0 means the origin is outside this edge's line
-    out_dist = np.where(real, -cross / np.where(real, elen, 1.0), -np.inf)
-    near = np.max(out_dist, axis=1) <= PRUNE_Z  # (K,)
-    edge = np.flatnonzero((real & near[:, None]).ravel())  # edges to integrate
-    a1, a2 = z1.ravel()[edge], z2.ravel()[edge]
-    c1, c2 = b1.ravel()[edge], b2.ravel()[edge]
-    f1, f2, ln, cr = e1.ravel()[edge], e2.ravel()[edge], elen.ravel()[edge], cross.ravel()[edge]
-    dth = np.arctan2(cr, a1 * c1 + a2 * c2)  # signed angle a -> b, (-pi, pi]
-    h = np.abs(cr) / ln  # distance origin -> edge line
-    mass = dth / (2.0 * np.pi)  # the limit for far edges: the integrand is 1
-    q = np.flatnonzero(h < FAR_EDGE_Z)
-    if len(q):
-        sgn = np.where(cr[q] >= 0, 1.0, -1.0)
-        phi = np.arctan2(-f1[q] * sgn, f2[q] * sgn)  # the edge normal away from the origin
-        start = np.arctan2(a2[q], a1[q]) - phi  # angle of the edge's start from the normal
-        theta = start[:, None] + dth[q, None] * (_GL_X + 1.0) / 2.0  # (Q, nodes)
-        cosd = np.maximum(np.cos(theta), 1e-9)
-        integrand = -np.expm1(-0.5 * (h[q, None] / cosd) ** 2)
-        mass[q] = (integrand @ _GL_W) * dth[q] / (4.0 * np.pi)
-    total = np.bincount(edge // V, weights=mass, minlength=K)
-    return np.clip(np.where(near, total, 0.0), 0.0, 1.0)
+    length = np.sqrt(e1 * e1 + e2 * e2)
+    real = length > 1e-6  # repeated vertices make empty edges, which add nothing
+    length = np.maximum(length, np.float32(1e-6))
+    h = np.abs(cross) / length
+    near = np.flatnonzero(real & (h < WEDGE_H_MAX))  # the other edges' wedges hold < 5e-10
+    length, h, cross = length.ravel()[near], h.ravel()[near], cross.ravel()[near]
+    t_a = (z1.ravel()[near] * e1.ravel()[near] + z2.ravel()[near] * e2.ravel()[near]) / length
+    # an edge through the origin counts as seen from inside, as in ``inside`` (cross >= 0)
+    sign = np.where(cross >= 0.0, np.float32(1.0), np.float32(-1.0))
+    beyond = sign * _owen_t(h, np.stack((t_a + length, t_a)))
+    total = inside - np.bincount(near // V, weights=beyond, minlength=K)
+    return np.clip(total, 0.0, 1.0)
+
+
+@functools.cache
+def _owen_t_cells() -> NDArrayF32:
+    """Bilinear coefficients of every cell of :func:`wedge_table`: (NH * NW, 4) float32 rows
+    [v00, v01 - v00, v10 - v00, v11 - v10 - v01 + v00] (v_ij: the corner i in h, j in w), so
+    that one row gather reads a cell (the last row and column are padding)."""
+    v = wedge_table()
+    v00 = v
+    v01 = np.concatenate((v[:, 1:], v[:, -1:]), axis=1)
+    v10 = np.concatenate((v[1:], v[-1:]), axis=0)
+    v11 = np.concatenate((v10[:, 1:], v10[:, -1:]), axis=1)
+    cells = np.stack((v00, v01 - v00, v10 - v00, v11 - v10 - v01 + v00), axis=-1)
+    return np.ascontiguousarray(cells.reshape(-1, 4), dtype=np.float32)
+
+
+def _owen_t(h: NDArrayF32, t: NDArrayF32) -> NDArrayF32:
+    """T(h, t_end / h) - T(h, t_start / h) (E,) for edge lines at distances h (E,) < WEDGE_H_MAX
+    and positions t (2, E) [end, start] along them (whitened units), from :func:`wedge_table`."""
+    cells = _owen_t_cells()
+    nh, nw = WEDGE_NH, WEDGE_NW
+    hi = h * np.float32((nh - 1) / WEDGE_H_MAX)
+    i0 = np.minimum(hi.astype(np.intp), nh - 2)
+    fh = hi - i0
+    w = t / (h + np.abs(t) + np.float32(1e-12))
+    aw = np.abs(w) * np.float32(nw - 1)
+    j0 = np.minimum(aw.astype(np.intp), nw - 2)
+    fw = aw - j0
+    c = np.take(cells, i0 * nw + j0, axis=0)  # (2, E, 4)
+    val = c[..., 0] + fw * c[..., 1] + fh * (c[..., 2] + fw * c[..., 3])
+    val = np.copysign(val, w)
+    return val[0] - val[1]
 
 
 def collision_octagon(
@@ -255,18 +330,43 @@ def collision_octagon(
         (K, 8, 2) vertices counter-clockwise (duplicates where the boxes are aligned). Each
         vertex is the support point of the sum in one of 8 directions between edge normals.
     """
-    a, b = ego_half
-    half = np.mod(rel_yaw, np.pi / 2)[:, None] / 2  # (K, 1)
-    # the 8 directions half + k pi/4 by rotating (cos half, sin half) by constant angles
-    ck, sk = np.cos(np.arange(8) * (np.pi / 4)), np.sin(np.arange(8) * (np.pi / 4))
-    c0, s0 = np.cos(half), np.sin(half)
-    ux, uy = c0 * ck - s0 * sk, s0 * ck + c0 * sk  # (K, 8)
-    c, s = np.cos(rel_yaw)[:, None], np.sin(rel_yaw)[:, None]
-    ax = agent_half[:, 0:1] * np.sign(ux * c + uy * s)  # signs in the agent's axes
-    ay = agent_half[:, 1:2] * np.sign(uy * c - ux * s)
-    vx = a * np.sign(ux) + ax * c - ay * s
-    vy = b * np.sign(uy) + ax * s + ay * c
+    rel_yaw = np.asarray(rel_yaw, dtype=np.float64)
+    vx, vy = _octagon(ego_half, np.asarray(agent_half), np.cos(rel_yaw), np.sin(rel_yaw))
     return np.stack((vx, vy), axis=-1)
+
+
+# Vertex k of the octagon for a relative yaw in [0, pi / 2) is the ego box's support point
+# (a EX_k, b EY_k) plus the agent box's corner (SX_k p, SY_k q) rotated by that yaw
+_EX = np.array([1.0, 1.0, -1.0, -1.0, -1.0, -1.0, 1.0, 1.0])
+_EY = np.array([1.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0])
+_SX = np.array([1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0, 1.0])
+_SY = np.array([-1.0, 1.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0])
+
+
+def _octagon(
+    ego_half: tuple[float, float], agent_half: NDArrayF64, c: NDArrayF64, s: NDArrayF64
+) -> tuple[NDArrayF64, NDArrayF64]:
+    """:func:`collision_octagon` from the cosine and sine (K,) of the relative yaw, without
+    trigonometry: the vertices x, y (K, 8), m.
+
+    A box turned by a quarter turn is the box with its half extents swapped, so the relative
+    yaw is reduced to [0, pi / 2) (swapping the agent's extents for odd quarters); there the
+    vertices follow one fixed pattern of support points (``_EX`` ... ``_SY``).
+    """
+    a, b = ego_half
+    q1 = (c > 0) & (s >= 0)
+    q2 = (c <= 0) & (s > 0)
+    q3 = (c < 0) & (s <= 0)
+    cr = np.select((q1, q2, q3), (c, s, -c), -s)  # cos and sin of the reduced yaw
+    sr = np.select((q1, q2, q3), (s, -c, -s), c)
+    odd = q2 | ~(q1 | q3)
+    p = np.where(odd, agent_half[:, 1], agent_half[:, 0])[:, None]
+    q = np.where(odd, agent_half[:, 0], agent_half[:, 1])[:, None]
+    cr, sr = cr[:, None], sr[:, None]
+    pc, ps, qc, qs = p * cr, p * sr, q * cr, q * sr
+    vx = a * _EX + pc * _SX - qs * _SY
+    vy = b * _EY + ps * _SX + qc * _SY
+    return vx, vy
 
 
 def collision_probability(
@@ -275,18 +375,22 @@ def collision_probability(
     """P_col (S, T): probability that the ego box overlaps any agent box at t = 0.1 ... 3.0.
 
     Every mode is integrated over the exact collision octagon
-    (:func:`gaussian_mass_in_polygons`), gated: (sample, step, agent) triples farther apart than
-    the two boxes' half diagonals plus ``GATE_SIGMAS`` of the widest mode are skipped. Agents
-    combine as independent: 1 - prod(1 - P_agent). Samples marked in ``skip`` (S,) bool (the
-    infeasible ones, which the planner excludes anyway) are not evaluated and get 0.
+    (:func:`gaussian_mass_in_polygons`), gated twice: (sample, step, agent) triples farther
+    apart than the two boxes' half diagonals plus ``GATE_SIGMAS`` of the widest mode are
+    skipped, and so is every mode whose mean lies more than ``PRUNE_Z`` of its own standard
+    deviations outside the octagon's bounding box along either ego axis (its mass there is
+    below 5e-4). Agents combine as independent: 1 - prod(1 - P_agent). Samples marked in
+    ``skip`` (S,) bool (the infeasible ones, which the planner excludes anyway) are not
+    evaluated and get 0.
     """
     xy, yaw = lat.xy[:, 1:], lat.yaw[:, 1:]
     S, T = yaw.shape
     N = pred.num_agents
     if N == 0:
         return np.zeros((S, T))
-    headings = pred.headings(ctx_agent_yaw(ctx))
     live = np.ones(S, dtype=bool) if skip is None else ~skip
+    if not np.any(live):
+        return np.zeros((S, T))
     ego_half = (float(ctx.ego_size[0]) / 2, float(ctx.ego_size[1]) / 2)
     agent_half = ctx.agent_sizes / 2  # (N, 2)
     reach_geom = np.hypot(*ego_half) + np.hypot(agent_half[:, 0], agent_half[:, 1])  # (N,)
@@ -295,8 +399,6 @@ def collision_probability(
     spread = np.linalg.norm(pred.mu - centre[:, None], axis=-1) + GATE_SIGMAS * pred.sigma.max(-1)
     gate = reach_geom[:, None] + spread.max(axis=1)  # (N, T)
     # coarse test against the bounding box of all samples at each step
-    if not np.any(live):
-        return np.zeros((S, T))
     lo, hi = xy[live].min(axis=0), xy[live].max(axis=0)  # (T, 2)
     near_box = np.all(
         (centre > lo[None] - gate[..., None]) & (centre < hi[None] + gate[..., None]), axis=-1
@@ -308,38 +410,67 @@ def collision_probability(
     pts = xy[rows][:, t_i].astype(np.float32)  # (S_live, K, 2)
     d2 = np.sum((pts - centre[n_i, t_i].astype(np.float32)[None]) ** 2, axis=-1)  # (S, K)
     s_c, k_c = np.nonzero(d2 < (gate[n_i, t_i] ** 2)[None].astype(np.float32))
-    s_c, n_c, t_c = rows[s_c], n_i[k_c], t_i[k_c]
     if len(s_c) == 0:
         return np.zeros((S, T))
+    s_c, n_c, t_c = rows[s_c], n_i[k_c], t_i[k_c]
     M = pred.num_modes
-    # expand over modes, keep the modes inside their own gate
-    s_m = np.repeat(s_c, M)
-    t_m = np.repeat(t_c, M)
-    n_m = np.repeat(n_c, M)
-    m_m = np.tile(np.arange(M), len(s_c))
-    mu = pred.mu[n_m, m_m, t_m]  # (K, 2)
-    sig = pred.sigma[n_m, m_m, t_m]
-    p_xy = xy[s_m, t_m]
-    dist = np.linalg.norm(mu - p_xy, axis=-1)
-    keep = (dist < reach_geom[n_m] + GATE_SIGMAS * sig.max(-1)) & (pred.probs[n_m, m_m] > 1e-4)
-    s_m, t_m, n_m, m_m, mu, sig, p_xy = (x[keep] for x in (s_m, t_m, n_m, m_m, mu, sig, p_xy))
-    if len(s_m) == 0:
+    # per (agent, mode, step), one row each: mean, covariance entries, heading cos / sin, half
+    # extents, mode probability (so that one gather fetches them all)
+    sig = pred.sigma
+    heading = pred.headings(ctx_agent_yaw(ctx))
+    shape = (N, M, T)
+    mode_rows = np.stack(
+        (
+            pred.mu[..., 0],
+            pred.mu[..., 1],
+            sig[..., 0] ** 2,
+            sig[..., 1] ** 2,
+            pred.rho * sig[..., 0] * sig[..., 1],
+            np.cos(heading),
+            np.sin(heading),
+            np.broadcast_to(agent_half[:, None, None, 0], shape),
+            np.broadcast_to(agent_half[:, None, None, 1], shape),
+            np.broadcast_to(pred.probs[..., None], shape),
+        ),
+    ).reshape(-1, N * M * T)
+    # per (sample, step): position and heading cos / sin
+    point_rows = np.stack((xy[..., 0], xy[..., 1], np.cos(yaw), np.sin(yaw))).reshape(4, S * T)
+    mode_ok = pred.probs > 1e-4  # (N, M)
+    # expand over the modes worth integrating
+    take = mode_ok[n_c].ravel()  # (C * M,)
+    s_m = np.repeat(s_c, M)[take]
+    t_m = np.repeat(t_c, M)[take]
+    n_m = np.repeat(n_c, M)[take]
+    m_m = np.tile(np.arange(M), len(s_c))[take]
+    g = s_m * T + t_m  # into the (S, T) arrays
+    mr = np.take(mode_rows, (n_m * M + m_m) * T + t_m, axis=1)  # (10, K)
+    pr = np.take(point_rows, g, axis=1)  # (4, K)
+    cos_psi, sin_psi = pr[2], pr[3]
+    dx, dy = mr[0] - pr[0], mr[1] - pr[1]
+    # the mean and covariance in the frame of the ego at that point: R(-psi) (.) R(-psi)^T
+    mx = cos_psi * dx + sin_psi * dy
+    my = -sin_psi * dx + cos_psi * dy
+    vxx, vyy, vxy = mr[2], mr[3], mr[4]
+    cc, ss, cs = cos_psi * cos_psi, sin_psi * sin_psi, cos_psi * sin_psi
+    cxx = cc * vxx + 2 * cs * vxy + ss * vyy
+    cyy = ss * vxx - 2 * cs * vxy + cc * vyy
+    cxy = (cc - ss) * vxy + cs * (vyy - vxx)
+    # the agent's yaw relative to the ego's: cos and sin by the angle-difference formulas
+    c_rel = mr[5] * cos_psi + mr[6] * sin_psi
+    s_rel = mr[6] * cos_psi - mr[5] * sin_psi
+    ac, as_ = np.abs(c_rel), np.abs(s_rel)
+    ext_x = ego_half[0] + mr[7] * ac + mr[8] * as_
+    ext_y = ego_half[1] + mr[7] * as_ + mr[8] * ac
+    keep = (np.abs(mx) - ext_x < PRUNE_Z * np.sqrt(cxx)) & (
+        np.abs(my) - ext_y < PRUNE_Z * np.sqrt(cyy)
+    )
+    if not np.any(keep):
         return np.zeros((S, T))
-    psi = yaw[s_m, t_m]
-    c, s = np.cos(psi), np.sin(psi)
-    rel = mu - p_xy
-    mean = np.stack((c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]), axis=-1)
-    r = pred.rho[n_m, m_m, t_m]
-    sxx, syy, sxy = sig[:, 0] ** 2, sig[:, 1] ** 2, r * sig[:, 0] * sig[:, 1]
-    # rotate the covariance into the ego-point frame: R(-psi) S R(-psi)^T
-    cxx = c * c * sxx + 2 * c * s * sxy + s * s * syy
-    cyy = s * s * sxx - 2 * c * s * sxy + c * c * syy
-    cxy = (c * c - s * s) * sxy + c * s * (syy - sxx)
-    cov = np.stack((np.stack((cxx, cxy), -1), np.stack((cxy, cyy), -1)), -2)
-    octagon = collision_octagon(ego_half, agent_half[n_m], headings[n_m, m_m, t_m] - psi)
-    p = gaussian_mass_in_polygons(mean, cov, octagon) * pred.probs[n_m, m_m]
+    k = np.flatnonzero(keep)
+    vx, vy = _octagon(ego_half, mr[7:9, k].T, c_rel[k], s_rel[k])
+    p = _polygon_mass(vx - mx[k, None], vy - my[k, None], cxx[k], cxy[k], cyy[k]) * mr[9, k]
     # per (sample, step, agent) mixture probability, then 1 - prod over agents
-    key = (s_m * T + t_m) * N + n_m
+    key = g[k] * N + n_m[k]
     per_agent = np.bincount(key, weights=p, minlength=S * T * N)
     hit = np.flatnonzero(per_agent)
     lf = np.log1p(-np.minimum(per_agent[hit], 1.0 - 1e-12))

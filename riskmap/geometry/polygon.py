@@ -40,21 +40,20 @@ def signed_distance(points: NDArrayF64, polygons: NDArrayF64) -> NDArrayF64:
         (K,) distance to the polygon's boundary, negative where the point lies inside
         (even-odd rule, so any simple polygon works, convex or not).
     """
-    a = polygons
-    b = np.roll(polygons, -1, axis=1)
-    ab = b - a
-    ap = points[:, None, :] - a
-    len2 = np.einsum("kvi,kvi->kv", ab, ab)
-    f = np.clip(np.einsum("kvi,kvi->kv", ap, ab) / np.maximum(len2, 1e-12), 0.0, 1.0)
-    diff = ap - f[..., None] * ab
-    dist = np.sqrt(np.min(np.einsum("kvi,kvi->kv", diff, diff), axis=1))
+    ax, ay = polygons[..., 0], polygons[..., 1]  # (K, V)
+    bx, by = np.roll(ax, -1, axis=1), np.roll(ay, -1, axis=1)
+    abx, aby = bx - ax, by - ay
+    px, py = points[:, 0:1], points[:, 1:2]  # (K, 1)
+    apx, apy = px - ax, py - ay
+    len2 = np.maximum(abx * abx + aby * aby, 1e-12)
+    f = np.clip((apx * abx + apy * aby) / len2, 0.0, 1.0)
+    dx, dy = apx - f * abx, apy - f * aby
+    dist = np.sqrt(np.min(dx * dx + dy * dy, axis=1))
     # even-odd crossing test on a horizontal ray to +x
-    py = points[:, 1:2]
-    ay, by = a[..., 1], b[..., 1]
     straddle = (ay > py) != (by > py)
     with np.errstate(divide="ignore", invalid="ignore"):
-        x_cross = a[..., 0] + (py - ay) * ab[..., 0] / np.where(ab[..., 1] == 0, 1.0, ab[..., 1])
-    inside = np.sum(straddle & (x_cross > points[:, 0:1]), axis=1) % 2 == 1
+        x_cross = ax + (py - ay) * abx / np.where(aby == 0, 1.0, aby)
+    inside = np.sum(straddle & (x_cross > px), axis=1) % 2 == 1
     return np.where(inside, -dist, dist)
 
 

@@ -5,6 +5,7 @@ All coordinates are metres in whatever frame the caller uses (the planner uses t
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -142,6 +143,13 @@ class ReferenceLine:
         heading = _smooth(heading, window)
         curvature = _smooth(np.gradient(heading, step), window) if n > 2 else np.zeros(n)
         return cls(xy=xy, heading=heading, curvature=curvature, spacing=float(step))
+
+    @functools.cached_property
+    def origin_frenet(self) -> tuple[float, float]:
+        """(s, d) of the point (0, 0) of the line's frame, metres: the ego at t = 0 in the
+        planner, where every cycle needs it several times (computed once per line)."""
+        s, d = self.project_brute(np.zeros((1, 2)))
+        return float(s[0]), float(d[0])
 
     @property
     def length(self) -> float:

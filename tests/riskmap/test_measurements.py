@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -10,11 +12,15 @@ from riskmap.lattice import Lattice, sample_lattice
 from riskmap.measurements import (
     D_SDF_MAX,
     D_TL_NONE,
+    WEDGE_H_MAX,
+    WEDGE_NH,
+    WEDGE_NW,
     collision_octagon,
     collision_probability,
     ctx_agent_yaw,
     gaussian_mass_in_polygons,
     measure,
+    wedge_table,
 )
 from riskmap.metrics import boxes_overlap
 from riskmap.prediction import Prediction, constant_velocity
@@ -194,6 +200,65 @@ def test_polygon_mass_of_a_large_polygon_and_of_a_half_plane_like_box() -> None:
     # a box whose edge passes through the mean holds half the mass (x >= 0 half)
     box = np.array([[[0.0, -40.0], [40.0, -40.0], [40.0, 40.0], [0.0, 40.0]]])
     assert gaussian_mass_in_polygons(np.zeros((1, 2)), cov, box)[0] == pytest.approx(0.5, abs=1e-3)
+
+
+def test_the_owen_t_table_matches_its_closed_forms() -> None:
+    # T(h, infinity) = Phi(-h) / 2 and T(0, u) = arctan(u) / 2 pi; T(h, 1) = Phi(h) Phi(-h) / 2
+    table = wedge_table().astype(np.float64)
+    h = np.linspace(0.0, WEDGE_H_MAX, WEDGE_NH)
+    phi = 0.5 * np.array([math.erfc(x / math.sqrt(2.0)) for x in h])  # Phi(-h)
+    np.testing.assert_allclose(table[:, -1], 0.5 * phi, atol=2e-6)
+    w = np.linspace(0.0, 1.0, WEDGE_NW)
+    np.testing.assert_allclose(table[0], np.arctan2(w, 1.0 - w) / (2 * np.pi), atol=2e-6)
+    j = (WEDGE_NW - 1) // 2  # w = 1/2: u = 1
+    np.testing.assert_allclose(table[:, j], 0.5 * phi * (1.0 - phi), atol=2e-6)
+
+
+def test_polygon_mass_matches_monte_carlo_across_scales() -> None:
+    # tiny, comparable and huge Gaussians against random octagons, means inside, on the edge
+    # and outside
+    rng = np.random.default_rng(3)
+    K, draws = 60, 200_000
+    half = np.column_stack((rng.uniform(0.3, 2.5, K), rng.uniform(0.3, 1.1, K)))
+    octagons = collision_octagon((2.4, 1.0), half, rng.uniform(-np.pi, np.pi, K))
+    mean = rng.uniform(-5.0, 5.0, (K, 2))
+    scale = np.exp(rng.uniform(np.log(0.05), np.log(4.0), (K, 2)))
+    rho = rng.uniform(-0.95, 0.95, K)
+    cov = np.empty((K, 2, 2))
+    cov[:, 0, 0], cov[:, 1, 1] = scale[:, 0] ** 2, scale[:, 1] ** 2
+    cov[:, 0, 1] = cov[:, 1, 0] = rho * scale[:, 0] * scale[:, 1]
+    p = gaussian_mass_in_polygons(mean, cov, octagons)
+    for k in range(K):
+        x = rng.standard_normal((draws, 2)) @ np.linalg.cholesky(cov[k]).T + mean[k]
+        v = octagons[k]
+        e = np.roll(v, -1, axis=0) - v
+        left = e[None, :, 0] * (x[:, None, 1] - v[None, :, 1]) - e[None, :, 1] * (
+            x[:, None, 0] - v[None, :, 0]
+        )
+        mc = np.all(left >= 0.0, axis=1).mean()
+        assert abs(p[k] - mc) < 0.004, (k, p[k], mc)  # MC standard error <= 0.0011
+    assert p.min() < 0.01 and p.max() > 0.99 and np.any((p > 0.2) & (p < 0.8))
+
+
+def test_the_collision_octagon_is_the_minkowski_sum_of_the_boxes() -> None:
+    rng = np.random.default_rng(4)
+    K = 500
+    half = np.column_stack((rng.uniform(0.3, 2.5, K), rng.uniform(0.3, 1.1, K)))
+    yaw = np.concatenate((rng.uniform(-4.0, 4.0, K - 9), np.arange(-4, 5) * np.pi / 2))
+    octagons = collision_octagon((2.4, 1.0), half, yaw)
+    # support function of the sum = sum of the boxes' support functions, in every direction
+    th = np.linspace(0.0, 2 * np.pi, 90, endpoint=False)
+    d = np.stack((np.cos(th), np.sin(th)), axis=-1)  # (D, 2)
+    ego = 2.4 * np.abs(d[:, 0]) + 1.0 * np.abs(d[:, 1])
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    along = d[None, :, 0] * c + d[None, :, 1] * s  # directions in the agent's axes
+    across = -d[None, :, 0] * s + d[None, :, 1] * c
+    agent = half[:, :1] * np.abs(along) + half[:, 1:] * np.abs(across)
+    np.testing.assert_allclose((octagons @ d.T).max(axis=1), ego[None] + agent, atol=1e-9)
+    # counter-clockwise: non-negative turn at every vertex
+    e = np.roll(octagons, -1, axis=1) - octagons
+    turn = e[..., 0] * np.roll(e, -1, axis=1)[..., 1] - e[..., 1] * np.roll(e, -1, axis=1)[..., 0]
+    assert np.all(turn >= -1e-9)
 
 
 @pytest.mark.parametrize("behind", [1.0, 10.0])
