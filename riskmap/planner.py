@@ -68,7 +68,8 @@ def hard_constraints(lat: Lattice, m: Measurements) -> tuple[NDArrayBool, dict[s
 
     Reasons: infeasible (curvature/acceleration limits), static_obstacle (a circle penetrates an
     obstacle, d_sdf < 0), red_light (crosses a binding red/yellow stop line), collision
-    (P_col above ``P_COL_MAX`` at some step).
+    (P_col above ``P_COL_MAX`` at some step), following_distance (ends too close behind an
+    agent ahead to stop behind it: :func:`riskmap.measurements.following_violation`).
     """
     reasons = {
         "infeasible": ~lat.feasible,
@@ -76,6 +77,8 @@ def hard_constraints(lat: Lattice, m: Measurements) -> tuple[NDArrayBool, dict[s
         "red_light": m.crosses_red,
         "collision": np.any(m.p_col > P_COL_MAX, axis=1),
     }
+    if m.too_close is not None:
+        reasons["following_distance"] = m.too_close
     bad = np.zeros(lat.count, dtype=bool)
     for r in reasons.values():
         bad |= r
@@ -84,13 +87,14 @@ def hard_constraints(lat: Lattice, m: Measurements) -> tuple[NDArrayBool, dict[s
 
 def safe_but_infeasible(lat: Lattice, m: Measurements) -> NDArrayBool:
     """(S,) samples that fail only the kinematic limits (0 < ``lat.excess`` < inf) and pass
-    every safety constraint (static obstacles, red lights, collision)."""
+    every safety constraint (static obstacles, red lights, collision, following distance)."""
     return (
         (lat.excess > 0.0)
         & np.isfinite(lat.excess)
         & ~np.any(m.d_sdf < 0.0, axis=1)
         & ~m.crosses_red
         & ~np.any(m.p_col > P_COL_MAX, axis=1)
+        & (np.ones(lat.count, dtype=bool) if m.too_close is None else ~m.too_close)
     )
 
 
@@ -201,6 +205,8 @@ def plan(
         if np.any(near):  # measure them (infeasible samples are not measured by default)
             m2 = measure(ctx, lat, pred, evaluate=near)
             m.d_sdf[near], m.p_col[near] = m2.d_sdf[near], m2.p_col[near]
+            if m.too_close is not None and m2.too_close is not None:
+                m.too_close[near] = m2.too_close[near]
             costs = evaluate_cost(m, params, v_target)
             bad = ~np.isfinite(costs.cost)
         soft = near & safe_but_infeasible(lat, m) & ~bad

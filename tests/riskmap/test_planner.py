@@ -235,3 +235,59 @@ def test_yaw_is_wrapped_in_the_ego_frame_too() -> None:
     doc["map"]["route"][0]["centerline"] = ring.tolist()
     yaw = _ego_traj(doc)[:, 3]
     assert np.all((yaw >= -np.pi) & (yaw < np.pi))
+
+
+def _lead_doc(ego_speed: float, gap: float, lead_speed: float, decel: float = 0.0) -> dict:
+    """One lane, a 4.5 m lead ``gap`` m (bumper to bumper) ahead at ``lead_speed``, whose
+    history brakes at ``decel`` m/s^2 (0: constant speed)."""
+    x0 = 2.4 + gap + 2.25
+    doc = straight_road(
+        lanes=1,
+        ego_speed=ego_speed,
+        agents=[{"x": x0, "y": 0.0, "vx": lead_speed, "vy": 0.0, "length": 4.5, "width": 1.9}],
+    )
+    rows = doc["agents"][0]["states"]
+    for row in rows:
+        t = row[0]
+        row[1] = x0 + lead_speed * t - 0.5 * decel * t**2
+        row[4] = lead_speed - decel * t
+    return doc
+
+
+def _end_gap_ok(doc: dict, lead_x: float, lead_v: float = 0.0) -> bool:
+    """Whether the plan ends where it can stop (at 6 m/s^2, + 1 m) behind a 4.5 m lead centred
+    at ``lead_x`` at ``lead_v`` (which could itself brake at 8 m/s^2)."""
+    traj = _ego_traj(doc)
+    x_end, v_end = traj[-1, 1], traj[-1, 4]
+    need = v_end**2 / 12.0 - lead_v**2 / 16.0 + 1.0
+    return x_end + 2.4 + need <= lead_x - 2.25 + 1e-6
+
+
+def test_a_sample_ending_too_close_behind_a_slower_lead_is_excluded() -> None:
+    # 14 m/s behind a 5 m/s lead 30 m ahead: holding speed collides only after the horizon
+    doc = _lead_doc(14.0, 30.0, 5.0)
+    ctx = DrivingContext.from_request(doc)
+    res = plan(ctx)
+    lat, m = res.lattice, res.measurements
+    assert m.too_close is not None
+    hold = np.flatnonzero(lat.feasible & (np.abs(lat.v_end - 14.0) < 1.0) & (lat.d_end == 0))
+    assert len(hold) and np.all(m.p_col[hold].max(axis=1) < 0.5)  # no collision within 3 s
+    assert np.all(m.too_close[hold])
+    assert res.exclusions["following_distance"] > 0
+    assert _end_gap_ok(doc, 2.4 + 30.0 + 2.25 + 5.0 * 3.0, 5.0)
+    # far behind, or standing behind a standing car, nothing is held back
+    far = plan(DrivingContext.from_request(_lead_doc(10.0, 150.0, 10.0)))
+    assert far.measurements.too_close is not None and not far.measurements.too_close.any()
+    queued = plan(DrivingContext.from_request(_lead_doc(0.0, 3.0, 0.0)))
+    assert queued.status == "ok" and np.all(queued.trajectory[:, 4] < 0.5)
+
+
+def test_a_braking_lead_is_followed_to_where_it_stops() -> None:
+    # the lead brakes at 3 m/s^2 from 6 m/s: it stops 6 m on, where constant velocity would put
+    # it 18 m on; the ego must end where it can stop behind the stopping point
+    braking = _lead_doc(10.0, 20.0, 6.0, decel=3.0)
+    stop_x = 2.4 + 20.0 + 2.25 + 6.0**2 / (2 * 3.0)
+    assert _end_gap_ok(braking, stop_x)
+    # with the same prediction and a steady history the ego may end closer
+    steady = _lead_doc(10.0, 20.0, 6.0)
+    assert not _end_gap_ok(steady, stop_x)
