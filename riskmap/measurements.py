@@ -207,6 +207,7 @@ def light_distance(
 # Gaussian mass of a convex polygon: a signed sum of wedge masses, read from one table
 # --------------------------------------------------------------------------------------------
 WEDGE_H_MAX = 6.0  # whitened distance beyond which a wedge's mass is its angle / 2 pi (< 1e-9 off)
+WEDGE_SEG_Z = 5.0  # an edge this far from the mean (whitened) is skipped: < 2e-6 of mass
 WEDGE_NH, WEDGE_NW = 241, 257  # table nodes in h (0 ... WEDGE_H_MAX) and in w (0 ... 1)
 _WEDGE_PHI_NODES = 4096  # nodes of the cumulative integral behind the table
 
@@ -249,8 +250,8 @@ def gaussian_mass_in_polygons(
     edge's angle / 2 pi minus the mass of the same wedge beyond the edge's line (Owen's T, read
     from :func:`wedge_table`); the signed angles of a convex polygon's edges add up to 2 pi when
     it contains the origin and to 0 otherwise, so the polygon's mass is 1 or 0 minus the signed
-    sum of the wedges beyond its edges, and only edges whose line passes within
-    ``WEDGE_H_MAX`` of the origin are read. Within ~1e-4 of Monte-Carlo on random boxes and
+    sum of the wedges beyond its edges, and only edges that pass within ``WEDGE_SEG_Z`` of the
+    origin are read. Within ~1e-4 of Monte-Carlo on random boxes and
     covariances (see tests); whitened coordinates are float32.
 
     Args:
@@ -293,12 +294,19 @@ def _polygon_mass(
     real = length > 1e-6  # repeated vertices make empty edges, which add nothing
     length = np.maximum(length, np.float32(1e-6))
     h = np.abs(cross) / length
-    near = np.flatnonzero(real & (h < WEDGE_H_MAX))  # the other edges' wedges hold < 5e-10
-    length, h, cross = length.ravel()[near], h.ravel()[near], cross.ravel()[near]
-    t_a = (z1.ravel()[near] * e1.ravel()[near] + z2.ravel()[near] * e2.ravel()[near]) / length
+    t_a = (z1 * e1 + z2 * e2) / length  # the edge's start along its line, from the foot
+    t_b = t_a + length
+    # the wedge beyond an edge lies beyond the edge itself: at least the segment's distance
+    # from the origin, so one farther than WEDGE_SEG_Z holds < exp(-WEDGE_SEG_Z^2 / 2) / 2
+    seg2 = np.where(
+        (t_a <= 0.0) & (t_b >= 0.0), h * h, np.minimum(z1 * z1 + z2 * z2, b1 * b1 + b2 * b2)
+    )
+    near = np.flatnonzero(real & (seg2 < np.float32(WEDGE_SEG_Z**2)) & (h < WEDGE_H_MAX))
+    h, cross = h.ravel()[near], cross.ravel()[near]
+    t_a, t_b = t_a.ravel()[near], t_b.ravel()[near]
     # an edge through the origin counts as seen from inside, as in ``inside`` (cross >= 0)
     sign = np.where(cross >= 0.0, np.float32(1.0), np.float32(-1.0))
-    beyond = sign * _owen_t(h, np.stack((t_a + length, t_a)))
+    beyond = sign * _owen_t(h, np.stack((t_b, t_a)))
     total = inside - np.bincount(near // V, weights=beyond, minlength=K)
     return np.clip(total, 0.0, 1.0)
 
