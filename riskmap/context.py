@@ -28,7 +28,7 @@ from riskmap.contract import (
     parse_request,
 )
 from riskmap.errors import RequestError
-from riskmap.geometry.polyline import ReferenceLine, dedupe_points
+from riskmap.geometry.polyline import DEDUPE_EPS, ReferenceLine
 from riskmap.geometry.se2 import SE2, wrap_angle
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
@@ -59,27 +59,55 @@ def resample_rows(rows: NDArrayF64) -> tuple[NDArrayF64, NDArrayBool]:
     Returns:
         states (16, 5) [x, y, yaw, vx, vy] at ``HISTORY_T`` (zeros where invalid) and mask (16,).
     """
-    t = rows[:, 0]
-    g = HISTORY_T
-    j = np.searchsorted(t, g, side="left")  # first row with t >= g
-    lo = np.clip(j - 1, 0, len(t) - 1)
-    hi = np.clip(j, 0, len(t) - 1)
-    has_lo, has_hi = j - 1 >= 0, j < len(t)
-    bracket = has_lo & has_hi & (t[hi] - t[lo] <= MAX_GAP_S + 1e-9)
+    states, mask = resample_many([rows])
+    return states[0], mask[0]
+
+
+def resample_many(rows: list[NDArrayF64]) -> tuple[NDArrayF64, NDArrayBool]:
+    """:func:`resample_rows` for N histories at once (one pass over padded arrays).
+
+    Args:
+        rows: N arrays (K_i, 6) [t, x, y, yaw, vx, vy], each with t strictly increasing.
+
+    Returns:
+        states (N, 16, 5) [x, y, yaw, vx, vy] at ``HISTORY_T`` (zeros where invalid) and mask
+        (N, 16).
+    """
+    n, g = len(rows), HISTORY_T
+    if n == 0:
+        return np.zeros((0, len(g), 5)), np.zeros((0, len(g)), dtype=bool)
+    counts = np.array([len(r) for r in rows])
+    padded = np.zeros((n, int(counts.max()), 6))
+    padded[:, :, 0] = np.inf  # padding sorts after every grid time
+    for i, r in enumerate(rows):
+        padded[i, : len(r)] = r
+    t = padded[:, :, 0]  # (N, K)
+    j = np.sum(t[:, None, :] < g[None, :, None], axis=2)  # (N, 16) first row with t >= g
+    last = (counts - 1)[:, None]
+    lo = np.clip(j - 1, 0, last)
+    hi = np.clip(j, 0, last)
+    has_lo, has_hi = j - 1 >= 0, j < counts[:, None]
+    t_lo, t_hi = np.take_along_axis(t, lo, axis=1), np.take_along_axis(t, hi, axis=1)
+    bracket = has_lo & has_hi & (t_hi - t_lo <= MAX_GAP_S + 1e-9)
     # nearest row for snapping
-    near = np.where(np.abs(t[lo] - g) <= np.abs(t[hi] - g), lo, hi)
-    snap = np.abs(t[near] - g) <= SNAP_S + 1e-9
-    span = np.where(bracket, t[hi] - t[lo], 1.0)
-    f = np.where(bracket, (g - t[lo]) / np.maximum(span, 1e-9), 0.0)[:, None]
-    a, b = rows[lo, 1:], rows[hi, 1:]
+    near = np.where(np.abs(t_lo - g) <= np.abs(t_hi - g), lo, hi)
+    t_near = np.take_along_axis(t, near, axis=1)
+    snap = np.abs(t_near - g) <= SNAP_S + 1e-9
+    span = np.where(bracket, t_hi - t_lo, 1.0)
+    f = np.where(bracket, (g - t_lo) / np.maximum(span, 1e-9), 0.0)[..., None]  # (N, 16, 1)
+    vals = padded[:, :, 1:]
+
+    def at(idx: NDArrayInt) -> NDArrayF64:
+        return np.take_along_axis(vals, idx[..., None], axis=1)  # (N, 16, 5)
+
+    a, b = at(lo), at(hi)
     interp = a + f * (b - a)
-    interp[:, 2] = a[:, 2] + f[:, 0] * wrap_angle(b[:, 2] - a[:, 2])
-    n = rows[near, 1:].copy()
-    dt = (g - t[near])[:, None]
-    n[:, 0:2] += n[:, 3:5] * dt
-    out = np.where(bracket[:, None], interp, np.where(snap[:, None], n, 0.0))
+    interp[..., 2] = a[..., 2] + f[..., 0] * wrap_angle(b[..., 2] - a[..., 2])
+    moved = at(near)
+    moved[..., 0:2] += moved[..., 3:5] * (g - t_near)[..., None]
+    out = np.where(bracket[..., None], interp, np.where(snap[..., None], moved, 0.0))
     mask = bracket | snap
-    out[:, 2] = np.where(mask, wrap_angle(out[:, 2]), 0.0)
+    out[..., 2] = np.where(mask, wrap_angle(out[..., 2]), 0.0)
     return out, mask
 
 
@@ -207,53 +235,53 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
         agents, pose.inverse_transform_points(last_xy), limits.max_agents, "agents", warnings
     )
     n = len(keep)
-    agent_states = np.zeros((n, HISTORY_STEPS, 5))
-    agent_mask = np.zeros((n, HISTORY_STEPS), dtype=bool)
-    for out_i, i in enumerate(keep):
-        st, m = resample_rows(np.asarray(agents[i].states, dtype=np.float64))
-        agent_states[out_i], agent_mask[out_i] = st, m
+    agent_states, agent_mask = resample_many(
+        [np.asarray(agents[i].states, dtype=np.float64) for i in keep]
+    )
     agent_states = _transform_states(agent_states, agent_mask, pose)
     type_code = {t: i for i, t in enumerate(AGENT_TYPES)}
     agent_types = np.array([type_code[agents[i].type] for i in keep], dtype=np.int64)
     agent_sizes = np.array([[agents[i].length, agents[i].width] for i in keep]).reshape(n, 2)
 
     # --- map
-    def to_ego(pts: list[tuple[float, float]], loc: tuple[str | int, ...], min_pts: int) -> Any:
-        arr = np.asarray(pts, dtype=np.float64)
-        if len(arr) > limits.max_points:
-            raise RequestError.single(loc, f"at most {limits.max_points} points, got {len(arr)}")
-        arr = dedupe_points(pose.inverse_transform_points(arr))
-        if len(arr) < min_pts:
+    def to_ego(
+        polylines: list[list[tuple[float, float]]], field: str, key: str, min_pts: int
+    ) -> Any:
+        """Polylines (map frame) -> ego frame without consecutive duplicates, all in one pass;
+        the first bad one (in order) raises, naming ("map", field, i, key)."""
+        if not polylines:
+            return []
+        lens = np.array([len(p) for p in polylines])
+        flat = np.asarray([pt for p in polylines for pt in p], dtype=np.float64).reshape(-1, 2)
+        ego = pose.inverse_transform_points(flat)
+        starts = np.concatenate(([0], np.cumsum(lens)[:-1]))
+        keep = np.ones(len(ego), dtype=bool)
+        keep[1:] = np.linalg.norm(np.diff(ego, axis=0), axis=1) > DEDUPE_EPS
+        keep[starts] = True  # each polyline's first point
+        distinct = np.add.reduceat(keep, starts)
+        bad = np.flatnonzero((lens > limits.max_points) | (distinct < min_pts))
+        if len(bad):
+            i = int(bad[0])
+            loc = ("map", field, i, key)
+            if lens[i] > limits.max_points:
+                raise RequestError.single(loc, f"at most {limits.max_points} points, got {lens[i]}")
             raise RequestError.single(loc, f"needs at least {min_pts} distinct points")
-        return arr
+        return np.split(ego[keep], np.cumsum(distinct)[:-1])
 
     m = req.map
     if len(m.route) > limits.max_routes:
         raise RequestError.single(
             ("map", "route"), f"at most {limits.max_routes} route lines, got {len(m.route)}"
         )
-    route_points = [
-        to_ego(r.centerline, ("map", "route", i, "centerline"), 2) for i, r in enumerate(m.route)
-    ]
+    route_points = to_ego([r.centerline for r in m.route], "route", "centerline", 2)
     routes = [ReferenceLine.from_points(p) for p in route_points]
     limits_v = np.array([r.speed_limit or DEFAULT_SPEED_LIMIT for r in m.route], dtype=np.float64)
 
     budget = limits.max_polylines - len(routes)
-    lanes = [
-        to_ego(x.centerline, ("map", "lanes", i, "centerline"), 2) for i, x in enumerate(m.lanes)
-    ]
-    cws = [
-        to_ego(x.polygon, ("map", "crosswalks", i, "polygon"), 3)
-        for i, x in enumerate(m.crosswalks)
-    ]
-    obs = [
-        to_ego(x.polygon, ("map", "static_obstacles", i, "polygon"), 3)
-        for i, x in enumerate(m.static_obstacles)
-    ]
-    lights = [
-        to_ego(x.stop_line, ("map", "traffic_lights", i, "stop_line"), 2)
-        for i, x in enumerate(m.traffic_lights)
-    ]
+    lanes = to_ego([x.centerline for x in m.lanes], "lanes", "centerline", 2)
+    cws = to_ego([x.polygon for x in m.crosswalks], "crosswalks", "polygon", 3)
+    obs = to_ego([x.polygon for x in m.static_obstacles], "static_obstacles", "polygon", 3)
+    lights = to_ego([x.stop_line for x in m.traffic_lights], "traffic_lights", "stop_line", 2)
 
     def nearest(polys: list[NDArrayF64]) -> NDArrayF64:
         if not polys:

@@ -12,8 +12,10 @@ import numpy as np
 
 from riskmap.types import NDArrayF64
 
+DEDUPE_EPS = 1e-6  # m: consecutive points closer than this are duplicates
 
-def dedupe_points(points: NDArrayF64, eps: float = 1e-6) -> NDArrayF64:
+
+def dedupe_points(points: NDArrayF64, eps: float = DEDUPE_EPS) -> NDArrayF64:
     """Drop consecutive duplicate points of a polyline (P, 2) -> (P', 2)."""
     points = np.asarray(points, dtype=np.float64)
     if len(points) < 2:

@@ -7,7 +7,13 @@ import copy
 import numpy as np
 import pytest
 
-from riskmap.context import HISTORY_T, ContextLimits, DrivingContext, resample_rows
+from riskmap.context import (
+    HISTORY_T,
+    ContextLimits,
+    DrivingContext,
+    resample_many,
+    resample_rows,
+)
 from riskmap.errors import RequestError
 from riskmap.synthetic import straight_road
 
@@ -51,6 +57,31 @@ def test_resample_interpolates_yaw_across_pi() -> None:
     assert mask[-2:].all() and not mask[:-2].any()
     # 4/14 of the short way (+0.083 rad through pi), not of the long way through 0
     assert states[-2, 2] == pytest.approx(3.1 + (0.04 / 0.14) * (2 * np.pi - 6.2), abs=1e-9)
+
+
+def test_resampling_many_histories_at_once_matches_one_at_a_time() -> None:
+    # mixed lengths, gaps, jitter, a single row and rows beyond the grid's ends
+    rng = np.random.default_rng(5)
+    grid = np.round(np.arange(-2.5, 0.31, 0.05), 3)
+    histories = []
+    for k in (1, 2, 7, 16, 30, 40):
+        t = np.sort(rng.choice(grid, k, replace=False)) + rng.normal(0.0, 0.01, k)
+        t = np.sort(t)
+        xy, v = rng.normal(0, 50, (k, 2)), rng.normal(0, 5, (k, 2))
+        histories.append(np.column_stack((t, xy, rng.uniform(-4, 4, k), v)))
+    states, mask = resample_many(histories)
+    assert states.shape == (6, 16, 5) and mask.shape == (6, 16)
+    for i, rows in enumerate(histories):
+        one, one_mask = resample_rows(rows)
+        np.testing.assert_array_equal(mask[i], one_mask)
+        np.testing.assert_allclose(states[i], one, atol=1e-12)
+    # the loop the batch replaced: each history searched on its own
+    for i, rows in enumerate(histories):
+        j = np.searchsorted(rows[:, 0], HISTORY_T, side="left")
+        snapped = np.abs(rows[np.clip(j, 0, len(rows) - 1), 0] - HISTORY_T) <= 0.05 + 1e-9
+        assert np.all(mask[i][snapped])
+    empty_states, empty_mask = resample_many([])
+    assert empty_states.shape == (0, 16, 5) and empty_mask.shape == (0, 16)
 
 
 def test_agent_rows_are_resampled_and_masked() -> None:
