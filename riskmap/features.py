@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from riskmap.context import DrivingContext
-from riskmap.geometry.polyline import resample_polyline
+from riskmap.geometry.polyline import resample_polylines
 from riskmap.types import NDArrayF64
 
 MAP_TYPES: tuple[str, ...] = ("route", "lane", "crosswalk", "stop_line", "obstacle")
@@ -123,8 +123,9 @@ def featurize(ctx: DrivingContext, spec: FeatureSpec | None = None) -> dict[str,
     map_mask = np.zeros(P, bool)
     map_type = np.zeros(P, np.int64)
     map_attr = np.zeros((P, 5), np.float32)
-    for i, (kind, pts, attr) in enumerate(items):
-        map_pts[i] = resample_polyline(pts, K)
+    if m:
+        map_pts[:m] = resample_polylines([pts for _, pts, _ in items], K)
+    for i, (kind, _, attr) in enumerate(items):
         map_type[i], map_attr[i] = kind, attr
     map_mask[:m] = True
     out.update(map=map_pts, map_mask=map_mask, map_type=map_type, map_attr=map_attr)

@@ -44,6 +44,37 @@ def resample_polyline(points: NDArrayF64, num: int) -> NDArrayF64:
     return np.stack((np.interp(q, s, points[:, 0]), np.interp(q, s, points[:, 1])), axis=-1)
 
 
+def resample_polylines(polylines: list[NDArrayF64], num: int) -> NDArrayF64:
+    """:func:`resample_polyline` for L polylines at once: (L, num, 2), metres.
+
+    The polylines (P_i, 2) are padded with their last point (zero-length segments, which no
+    query falls into) and every query point finds its segment by counting arc lengths, so the
+    result equals resampling each one on its own.
+    """
+    n = len(polylines)
+    if n == 0:
+        return np.zeros((0, num, 2))
+    counts = np.array([len(p) for p in polylines])
+    pts = np.empty((n, int(counts.max()), 2))
+    for i, p in enumerate(polylines):
+        pts[i, : len(p)] = p
+        pts[i, len(p) :] = p[-1]
+    seg = np.linalg.norm(np.diff(pts, axis=1), axis=2)  # (L, P - 1)
+    s = np.concatenate((np.zeros((n, 1)), np.cumsum(seg, axis=1)), axis=1)  # (L, P)
+    if s.shape[1] < 2:  # single points everywhere
+        return np.repeat(pts[:, :1], num, axis=1)
+    q = np.linspace(0.0, 1.0, num)[None, :] * s[:, -1:]  # (L, num)
+    # the last vertex at or before each query (np.interp's segment), clipped to a segment start
+    i = np.sum(s[:, None, :] <= q[:, :, None], axis=2) - 1
+    i = np.clip(i, 0, s.shape[1] - 2)
+    s0 = np.take_along_axis(s, i, axis=1)
+    span = np.take_along_axis(s, i + 1, axis=1) - s0
+    f = np.where(span > 0.0, (q - s0) / np.where(span > 0.0, span, 1.0), 0.0)[..., None]
+    a = np.take_along_axis(pts, i[..., None], axis=1)
+    b = np.take_along_axis(pts, (i + 1)[..., None], axis=1)
+    return a + f * (b - a)
+
+
 FILLET_RADIUS = 10.0  # m, corners of a raw centreline are rounded to this radius where room allows
 FILLET_POINTS = 9  # points per rounded corner
 
