@@ -507,9 +507,10 @@ def collision_probability(
 def braking_extrapolation(ctx: DrivingContext) -> tuple[NDArrayF64, NDArrayF64, NDArrayBool]:
     """Where each decelerating agent stops (or is at t = 3 s) if it keeps braking as observed.
 
-    The deceleration is the change of speed over the last ``FOLLOW_BRAKING_WINDOW_S`` of valid
-    history; agents slowing by more than ``FOLLOW_BRAKING_MIN`` are extrapolated along their
-    current heading at that constant deceleration until standstill, within the 3 s horizon.
+    The deceleration is the change of speed over the last ``FOLLOW_BRAKING_WINDOW_S`` of history
+    (both ends valid, the agent seen at t = 0); agents slowing by more than
+    ``FOLLOW_BRAKING_MIN`` are extrapolated along their current heading at that constant
+    deceleration until standstill, within the 3 s horizon.
 
     Returns:
         end (N, 2) positions m and velocities (N, 2) m/s at t = 3 s (ego frame), and which
@@ -525,6 +526,7 @@ def braking_extrapolation(ctx: DrivingContext) -> tuple[NDArrayF64, NDArrayF64, 
     rows = np.arange(N)
     before = np.maximum(last - lag, 0)
     ok = ctx.agent_mask[rows, last] & ctx.agent_mask[rows, before] & (last - before == lag)
+    ok &= last == ctx.agent_states.shape[1] - 1  # seen now: an older state is not extrapolated
     now, then = ctx.agent_states[rows, last], ctx.agent_states[rows, before]  # (N, 5)
     speed = np.hypot(now[:, 3], now[:, 4])
     accel = (speed - np.hypot(then[:, 3], then[:, 4])) / (lag * DT)

@@ -15,6 +15,7 @@ from riskmap.measurements import (
     WEDGE_H_MAX,
     WEDGE_NH,
     WEDGE_NW,
+    braking_extrapolation,
     collision_octagon,
     collision_probability,
     ctx_agent_yaw,
@@ -276,3 +277,26 @@ def test_a_stop_line_along_the_ego_heading_is_ignored() -> None:
     ]
     _, _, m = _measure(doc)
     assert not m.crosses_red.any() and np.all(m.d_tl == D_TL_NONE)
+
+
+def test_braking_extrapolation_stops_a_braking_agent_where_its_deceleration_takes_it() -> None:
+    agents = [
+        {"id": "brakes", "x": 30.0, "y": 0.0, "vx": 6.0},
+        {"id": "steady", "x": 30.0, "y": 3.5, "vx": 6.0},
+        {"id": "lost", "x": 30.0, "y": 7.0, "vx": 6.0},
+    ]
+    doc = straight_road(lanes=3, agents=agents)
+    for a in doc["agents"]:
+        if a["id"] != "steady":  # 3 m/s^2 of braking in the history
+            for row in a["states"]:
+                row[1] = 30.0 + 6.0 * row[0] - 1.5 * row[0] ** 2
+                row[4] = 6.0 - 3.0 * row[0]
+        if a["id"] == "lost":
+            a["states"] = a["states"][:10]  # last seen 0.6 s ago
+    ctx = DrivingContext.from_request(doc)
+    end, vel, braking = braking_extrapolation(ctx)
+    order = [ctx.agent_ids.index(i) for i in ("brakes", "steady", "lost")]
+    assert braking[order].tolist() == [True, False, False]
+    b = order[0]
+    np.testing.assert_allclose(end[b], [30.0 + 6.0**2 / (2 * 3.0), 0.0], atol=0.05)
+    np.testing.assert_allclose(vel[b], [0.0, 0.0], atol=1e-9)
