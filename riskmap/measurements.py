@@ -119,8 +119,10 @@ def obstacle_distance(
     centre = polys.mean(axis=1)  # (O, 2)
     radius = np.max(np.linalg.norm(polys - centre[:, None], axis=-1), axis=1)  # (O,)
     reach = radius + float(ctx.ego_size[0]) / 2 + fp.radius + D_SDF_MAX
-    rel = xy.astype(np.float32)[:, :, None, :] - centre.astype(np.float32)[None, None]
-    near = np.sum(rel * rel, axis=-1) < (reach**2).astype(np.float32)  # (S, T, O)
+    px, py = xy[..., 0].astype(np.float32), xy[..., 1].astype(np.float32)  # (S, T)
+    dx = px[..., None] - centre[:, 0].astype(np.float32)  # (S, T, O)
+    dy = py[..., None] - centre[:, 1].astype(np.float32)
+    near = dx * dx + dy * dy < (reach**2).astype(np.float32)
     if skip is not None:
         near &= ~skip[:, None, None]
     s_i, t_i, o_i = np.nonzero(near)
@@ -128,8 +130,14 @@ def obstacle_distance(
         return out
     circles = fp.centres(xy[s_i, t_i], yaw[s_i, t_i])  # (K, n, 2)
     k, n = circles.shape[:2]
-    sd = signed_distance(circles.reshape(-1, 2), np.repeat(polys[o_i], n, axis=0))
-    sd = sd.reshape(k, n).min(axis=1) - fp.radius
+    # a circle farther from the obstacle's centre than its radius + the circle's + D_SDF_MAX
+    # is beyond the clip value whatever the polygon's shape: only the others are measured
+    cx, cy = circles[..., 0] - centre[o_i, 0:1], circles[..., 1] - centre[o_i, 1:2]  # (K, n)
+    close = cx * cx + cy * cy < ((radius[o_i] + fp.radius + D_SDF_MAX) ** 2)[:, None]
+    c_k, c_n = np.nonzero(close)
+    sd = np.full((k, n), D_SDF_MAX + fp.radius)
+    sd[c_k, c_n] = signed_distance(circles[c_k, c_n], polys[o_i[c_k]])
+    sd = sd.min(axis=1) - fp.radius
     dense = np.full((S, T, len(polys)), D_SDF_MAX)
     dense[s_i, t_i, o_i] = sd  # each (point, obstacle) pair appears once
     return np.minimum(out, dense.min(axis=2))
@@ -433,8 +441,10 @@ def collision_probability(
     if len(n_i) == 0:
         return np.zeros((S, T))
     rows = np.flatnonzero(live)
-    pts = xy[rows][:, t_i].astype(np.float32)  # (S_live, K, 2)
-    d2 = np.sum((pts - centre[n_i, t_i].astype(np.float32)[None]) ** 2, axis=-1)  # (S, K)
+    c = centre[n_i, t_i].astype(np.float32)  # (K, 2)
+    gx = xy[rows][:, t_i, 0].astype(np.float32) - c[:, 0]  # (S_live, K)
+    gy = xy[rows][:, t_i, 1].astype(np.float32) - c[:, 1]
+    d2 = gx * gx + gy * gy
     s_c, k_c = np.nonzero(d2 < (gate[n_i, t_i] ** 2)[None].astype(np.float32))
     if len(s_c) == 0:
         return np.zeros((S, T))
