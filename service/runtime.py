@@ -9,12 +9,14 @@ a :class:`~riskmap.context.DrivingContext` into the sessions' inputs and their o
 prediction and cost parameters.
 
 ``deadline_ms`` (or the ``budget_ms`` setting) is honoured by lowering the sample density: a
-per-process running estimate (EWMA) of planning milliseconds per sample unit, learnt from the
-warm-up and every real request, says how many samples fit in what is left of the budget.
+per-process running estimate (EWMAs per agent-count class) of planning milliseconds per sample
+unit, learnt from the warm-up and every real request, says how many samples fit in what is left
+of the budget.
 """
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import json
 import math
@@ -332,51 +334,97 @@ def load_model(settings: Settings) -> PlanningModel:
 # ---------------------------------------------------------------------------------------------
 # Sample-rate estimate
 # ---------------------------------------------------------------------------------------------
-AGENT_WEIGHT = 0.25  # one agent costs about a quarter of a sample's agent-free planning work
+AGENT_WEIGHT = 1.0  # prior: planning work per sample grows as 1 + AGENT_WEIGHT * ln(1 + agents)
+AGENT_CLASSES = (0, 1, 4, 16, 48)  # lower edges of the agent-count classes learnt apart
 HEADROOM = 0.9  # plan for 90 % of what is left of the budget
 
 
-class SampleRateEstimator:
-    """EWMA of the milliseconds one sample costs, for choosing the sample count under a budget.
+def agent_factor(agents: int) -> float:
+    """Prior cost of one sample with ``agents`` agents, relative to one without any.
 
-    Planning scales with samples and with agents (the collision measurement), so its rate is
-    kept per *sample unit* ``samples * (1 + AGENT_WEIGHT * agents)``; building and encoding the
-    response is kept per sample and return level. Thread-safe.
+    Collision measurement dominates and grows with the agents near the samples, not with their
+    count: agents beyond reach are gated out, so the cost saturates. ``1 + ln(1 + N)`` fits
+    ``bench/planner.py`` (400 samples: 0 / 8 / 32 / 64 agents took 1 : 2.9 : 4.6 : 5.2 of the
+    agent-free p50 on 2026-12-18, 1 : 3.1 : 5.0 : 5.8 in an earlier run; the prior gives
+    1 : 3.2 : 4.5 : 5.2); the linear weight it replaces (1 + 0.25 N) said 1 : 3 : 9 : 17.
+    """
+    return 1.0 + AGENT_WEIGHT * math.log1p(max(agents, 0))
+
+
+def agent_class(agents: int) -> int:
+    """Index of the class of ``agents`` in ``AGENT_CLASSES`` (0; 1-3; 4-15; 16-47; 48+)."""
+    return max(bisect.bisect_right(AGENT_CLASSES, agents) - 1, 0)
+
+
+class SampleRateEstimator:
+    """EWMAs of the milliseconds one sample costs, for choosing the sample count under a budget.
+
+    Planning is kept as ms per *sample unit* (one sample weighted by :func:`agent_factor`),
+    separately for each agent-count class (``AGENT_CLASSES``), because how much the agents cost
+    depends on the scenes a client sends (how many of them come near the samples), which the
+    prior cannot know. A class without an observation yet borrows the rate of the nearest class
+    that has one (the prior's factor carries it over). Building and encoding the response is
+    kept per sample and return level. Thread-safe.
     """
 
     def __init__(self, alpha: float = 0.2) -> None:
         self.alpha = alpha
         self._lock = threading.Lock()
-        self._plan: float | None = None
+        self._plan: dict[int, float] = {}  # agent class -> ms per sample unit
+        self._last: float | None = None  # the rate of any class, for the gauge
         self._post: dict[str, float] = {}
 
     @staticmethod
     def units(samples: int, agents: int) -> float:
-        return samples * (1.0 + AGENT_WEIGHT * agents)
+        return samples * agent_factor(agents)
 
     @property
     def plan_ms_per_unit(self) -> float:
-        """Current planning estimate, ms per sample unit (NaN before the first observation)."""
-        return math.nan if self._plan is None else self._plan
+        """Planning estimate of the class last updated, ms per sample unit (NaN before the
+        first observation)."""
+        return math.nan if self._last is None else self._last
+
+    def rates(self) -> dict[str, float]:
+        """ms per sample unit per learnt agent class, keyed "0", "1-3", ..., "48+"."""
+        edges = (*AGENT_CLASSES[1:], None)
+        names = [
+            f"{lo}" if hi == lo + 1 else (f"{lo}+" if hi is None else f"{lo}-{hi - 1}")
+            for lo, hi in zip(AGENT_CLASSES, edges, strict=True)
+        ]
+        with self._lock:
+            return {names[c]: r for c, r in sorted(self._plan.items())}
 
     def update(self, plan_ms: float, post_ms: float, samples: int, agents: int, level: str) -> None:
         if samples <= 0:
             return
         rate = plan_ms / self.units(samples, agents)
         post = post_ms / samples
+        c = agent_class(agents)
         with self._lock:
             a = self.alpha
-            self._plan = rate if self._plan is None else (1 - a) * self._plan + a * rate
+            old = self._plan.get(c)
+            self._plan[c] = rate if old is None else (1 - a) * old + a * rate
+            self._last = self._plan[c]
             old = self._post.get(level)
             self._post[level] = post if old is None else (1 - a) * old + a * post
+
+    def _rate(self, agents: int) -> float | None:
+        if not self._plan:
+            return None
+        c = agent_class(agents)
+        if c in self._plan:
+            return self._plan[c]
+        nearest = min(self._plan, key=lambda k: (abs(k - c), -k))  # ties: the busier class
+        return self._plan[nearest]
 
     def ms_per_sample(self, agents: int, level: str) -> float | None:
         """Estimated ms of planning plus encoding per sample for this many agents."""
         with self._lock:
-            if self._plan is None:
+            rate = self._rate(agents)
+            if rate is None:
                 return None
             post = self._post.get(level, max(self._post.values(), default=0.0))
-            return self._plan * (1.0 + AGENT_WEIGHT * agents) + post
+            return rate * agent_factor(agents) + post
 
     def affordable(
         self, requested: int, agents: int, level: str, available_ms: float, floor: int
@@ -600,7 +648,10 @@ class PlanningRuntime:
             ready=self.ready,
             warmup={"runs": s.warmup_runs, "total_ms": self.warmup_ms, "error": self.warmup_error},
             planning_ms_per_sample_unit=None if math.isnan(rate) else round(rate, 5),
-            agent_weight=AGENT_WEIGHT,
+            planning_ms_per_sample_unit_by_agents={
+                k: round(v, 5) for k, v in self.estimator.rates().items()
+            },
+            agent_factor=f"1 + {AGENT_WEIGHT:g} ln(1 + agents)",
             budget_ms=s.budget_ms,
             min_samples=s.min_samples,
             threads=s.threads,
@@ -616,6 +667,7 @@ class PlanningRuntime:
 
 __all__ = [
     "ADAPTERS",
+    "AGENT_CLASSES",
     "AGENT_WEIGHT",
     "MANIFEST_NAME",
     "HandsetModel",
@@ -627,6 +679,8 @@ __all__ = [
     "PlanningModel",
     "PlanningRuntime",
     "SampleRateEstimator",
+    "agent_class",
+    "agent_factor",
     "load_model",
     "register_adapter",
     "sha256_file",

@@ -28,6 +28,8 @@ from service.runtime import (
     OnnxModel,
     PlanningRuntime,
     SampleRateEstimator,
+    agent_class,
+    agent_factor,
     load_model,
     register_adapter,
 )
@@ -114,13 +116,51 @@ def test_estimator_lowers_samples_only_when_needed() -> None:
     assert (n, per) == (400, pytest.approx(0.0625))
     n, _ = est.affordable(400, 0, "summary", 16.0, 50)
     assert n == 230  # 90 % of 16 ms at 0.0625 ms per sample: 230.4
-    n, _ = est.affordable(400, 4, "summary", 16.0, 50)
-    assert n == 115  # agents make each sample dearer: 0.0625 * (1 + 0.25 * 4) = 0.125 ms
+    # 4 agents (another class, not seen yet): the prior's factor 1 + ln 5 = 2.609
+    n, per = est.affordable(400, 4, "summary", 16.0, 50)
+    assert per == pytest.approx(0.0625 * (1 + math.log(5)))
+    assert n == 88  # 14.4 ms / 0.1631 ms
     assert est.affordable(400, 0, "summary", -5.0, 50)[0] == 50  # the floor
     assert est.affordable(30, 0, "summary", 0.0, 50)[0] == 30  # never more than asked
     est.update(plan_ms=35.0, post_ms=4.0, samples=400, agents=0, level="full")
     assert est.plan_ms_per_unit == pytest.approx(0.075)  # EWMA of 0.0625 and 0.0875
     assert est.ms_per_sample(0, "full") == pytest.approx(0.075 + 0.01)
+
+
+def test_estimator_learns_each_agent_class_apart() -> None:
+    """Scenes whose agents cost less than the prior says (far away, gated out) are learnt in
+    their own class and do not make agent-free requests look cheap, nor the reverse."""
+    est = SampleRateEstimator(alpha=0.5)
+    assert [agent_class(n) for n in (0, 1, 3, 4, 15, 16, 47, 48, 500)] == [
+        0,
+        1,
+        1,
+        2,
+        2,
+        3,
+        3,
+        4,
+        4,
+    ]
+    est.update(plan_ms=20.0, post_ms=0.0, samples=400, agents=0, level="summary")  # 0.05 / sample
+    # 32 agents at 60 ms per 400 samples (3x, the prior would have said 4.5x)
+    est.update(plan_ms=60.0, post_ms=0.0, samples=400, agents=32, level="summary")
+    assert est.ms_per_sample(32, "summary") == pytest.approx(0.15)
+    assert est.ms_per_sample(0, "summary") == pytest.approx(0.05)  # unchanged by the 32s
+    # an unseen class borrows its nearest learnt neighbour's rate per unit (16-47 for 48+)
+    unit_32 = 0.15 / agent_factor(32)
+    assert est.ms_per_sample(64, "summary") == pytest.approx(unit_32 * agent_factor(64))
+    assert est.ms_per_sample(2, "summary") == pytest.approx(0.05 * agent_factor(2))
+    assert est.rates() == {"0": pytest.approx(0.05), "16-47": pytest.approx(unit_32)}
+    # 200 samples fit 30 ms at 0.15 ms per sample with 90 % headroom: 180
+    assert est.affordable(400, 32, "summary", 30.0, 50)[0] == 180
+    assert est.affordable(400, 0, "summary", 30.0, 50)[0] == 400
+
+
+def test_agent_factor_saturates() -> None:
+    assert agent_factor(0) == 1.0
+    assert agent_factor(64) / agent_factor(32) < 1.2  # the bench: 64 agents ~1.16x 32 agents
+    assert agent_factor(8) == pytest.approx(1 + math.log(9))
 
 
 # ---------------------------------------------------------------------------------------------
