@@ -24,6 +24,7 @@ from riskmap.contract import (
     DT,
     LIGHT_STATES,
     MAX_HISTORY_ROWS,
+    POLYLINE_LENGTH_LIMIT_M,
     PlanRequest,
     parse_request,
 )
@@ -274,6 +275,13 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
             ("map", "route"), f"at most {limits.max_routes} route lines, got {len(m.route)}"
         )
     route_points = to_ego([r.centerline for r in m.route], "route", "centerline", 2)
+    for i, pts in enumerate(route_points):  # each is resampled every 0.5 m: bound its length
+        length = float(np.sum(np.hypot(*np.diff(pts, axis=0).T)))
+        if length > POLYLINE_LENGTH_LIMIT_M:
+            raise RequestError.single(
+                ("map", "route", i, "centerline"),
+                f"at most {POLYLINE_LENGTH_LIMIT_M:g} m long, got {length:.0f} m",
+            )
     routes = [ReferenceLine.from_points(p) for p in route_points]
     limits_v = np.array([r.speed_limit or DEFAULT_SPEED_LIMIT for r in m.route], dtype=np.float64)
 

@@ -5,8 +5,9 @@ The same models serve the service (request validation and the OpenAPI schema), t
 counter-clockwise from +x; every coordinate of a request is in one metric map frame chosen by the
 client. State rows are ``[t, x, y, yaw, vx, vy]`` with ``t`` in seconds relative to now.
 
-Validation is strict: rows have exactly their columns, numbers are finite, ``t`` strictly
-increases, enum values are known, and unknown fields are rejected (a typo is an error, not a
+Validation is strict: rows have exactly their columns, numbers are finite and within physical
+bounds (``COORD_LIMIT_M`` ... ``VELOCITY_LIMIT_MPS``), ``t`` strictly increases, enum values are
+known, and unknown fields are rejected (a typo is an error, not a
 silently ignored option). Every failure is reported with its location in the document.
 """
 
@@ -37,8 +38,21 @@ EGO_T0_TOLERANCE = 1e-3  # s: the last ego row must have |t| <= this
 AGENT_T_TOLERANCE = 1e-6  # s: agent rows must have t <= this
 MIN_SAMPLES, MAX_SAMPLES = 10, 2500
 
-StateRow = tuple[float, float, float, float, float, float]
-Point = tuple[float, float]
+# Magnitude bounds of every number in a request: finite is not enough, a coordinate of 1e300
+# (or a 1e7 m long route) is no place a vehicle drives and would overflow the geometry or ask
+# for gigabytes of resampled points; such a request is a 422 naming the field.
+COORD_LIMIT_M = 1e7  # |x|, |y| in the map frame (UTM-sized frames fit)
+TIME_LIMIT_S = 3600.0  # |t| of a state row
+YAW_LIMIT_RAD = 1e4  # |yaw| (unwrapped headings are accepted)
+VELOCITY_LIMIT_MPS = 150.0  # |vx|, |vy|
+POLYLINE_LENGTH_LIMIT_M = 5000.0  # arc length of one route centreline (checked with the context)
+
+Coordinate = Annotated[float, Field(ge=-COORD_LIMIT_M, le=COORD_LIMIT_M)]
+Time = Annotated[float, Field(ge=-TIME_LIMIT_S, le=TIME_LIMIT_S)]
+Yaw = Annotated[float, Field(ge=-YAW_LIMIT_RAD, le=YAW_LIMIT_RAD)]
+Velocity = Annotated[float, Field(ge=-VELOCITY_LIMIT_MPS, le=VELOCITY_LIMIT_MPS)]
+StateRow = tuple[Time, Coordinate, Coordinate, Yaw, Velocity, Velocity]
+Point = tuple[Coordinate, Coordinate]
 PositiveLength = Annotated[float, Field(gt=0.0, le=30.0)]
 
 

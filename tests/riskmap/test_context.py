@@ -130,6 +130,22 @@ def _bad(mutate) -> RequestError:  # type: ignore[no-untyped-def]
             lambda d: d["map"]["route"][0].__setitem__("centerline", [[1.0, 1.0], [1.0, 1.0]]),
             ("map", "route", 0, "centerline"),
         ),
+        # finite but beyond the physical bounds: the geometry would overflow or allocate GBs
+        (lambda d: d["ego"]["states"][2].__setitem__(1, 1e300), ("ego", "states", 2, 1)),
+        (
+            lambda d: d["agents"][0]["states"][0].__setitem__(4, 400.0),
+            ("agents", 0, "states", 0, 4),
+        ),
+        (
+            lambda d: d["map"]["static_obstacles"].append(
+                {"id": "S", "polygon": [[0, 0], [1, 0], [1, -2e7]]}
+            ),
+            ("map", "static_obstacles", 0, "polygon", 2, 1),
+        ),
+        (  # a 2-point route 20 km long: 40 000 resampled points, over the 5 km limit
+            lambda d: d["map"]["route"][0].__setitem__("centerline", [[0.0, 0.0], [2e4, 0.0]]),
+            ("map", "route", 0, "centerline"),
+        ),
     ],
 )
 def test_bad_input_names_the_field(mutate, loc) -> None:  # type: ignore[no-untyped-def]

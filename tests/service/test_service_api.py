@@ -374,6 +374,15 @@ def _bad_option(d: dict[str, Any]) -> None:
     d["options"]["return"] = "everything"
 
 
+def _far_coordinate(d: dict[str, Any]) -> None:
+    d["agents"][1]["states"][0][2] = 1e300  # finite, and no place on Earth
+
+
+def _long_route(d: dict[str, Any]) -> None:
+    x, y = d["map"]["route"][0]["centerline"][0]
+    d["map"]["route"][0]["centerline"] = [[x, y], [x + 2e4, y]]  # 40 000 points at 0.5 m
+
+
 INVALID = {
     "nan": (_set_nan, ["ego", "states", 3, 1], "finite_number"),
     "wide-row": (_wide_row, ["agents", 1, "states", 2], "too_long"),
@@ -383,6 +392,8 @@ INVALID = {
     "unknown-agent-type": (_bad_agent_type, ["agents", 2, "type"], "enum"),
     "unknown-light-state": (_bad_light, ["map", "traffic_lights", 0, "state"], "enum"),
     "unknown-return-level": (_bad_option, ["options", "return"], "literal_error"),
+    "coordinate-out-of-bounds": (_far_coordinate, ["agents", 1, "states", 0, 2], "less_than_equal"),
+    "route-too-long": (_long_route, ["map", "route", 0, "centerline"], "value_error"),
 }
 
 
