@@ -29,6 +29,7 @@ from riskmap.contract import (
     parse_request,
 )
 from riskmap.errors import RequestError
+from riskmap.geometry.polygon import enclosing_polygon
 from riskmap.geometry.polyline import DEDUPE_EPS, ReferenceLine
 from riskmap.geometry.se2 import SE2, wrap_angle
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
@@ -49,6 +50,9 @@ class ContextLimits:
     max_polylines: int = 256
     max_points: int = 2000
     max_routes: int = 8  # reference lines: more is rejected (each gets its own lattice)
+    # static obstacle outlines with more vertices are replaced by the 32-gon of supporting lines
+    # around them (d_sdf costs O(vertices) per sample point): conservative, within 0.5 %
+    max_obstacle_vertices: int = 32
 
 
 def resample_rows(rows: NDArrayF64) -> tuple[NDArrayF64, NDArrayBool]:
@@ -307,6 +311,15 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
         k = _clip_nearest(polys, nearest(polys), max(budget, 0), name, warnings)
         kept[name] = k
         budget -= len(k)
+
+    n_max = limits.max_obstacle_vertices
+    for i in kept["map.static_obstacles"]:
+        if len(obs[i]) > n_max:
+            warnings.append(
+                f"map.static_obstacles.{i}: {len(obs[i])} vertices, replaced by the {n_max}-gon "
+                f"around them (at most {n_max} per obstacle)"
+            )
+            obs[i] = enclosing_polygon(obs[i], n_max)
 
     light_code = {s: i for i, s in enumerate(LIGHT_STATES)}
     kl = kept["map.traffic_lights"]

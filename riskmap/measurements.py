@@ -33,12 +33,14 @@ from riskmap.geometry.footprint import CircleFootprint
 from riskmap.geometry.polygon import pad_polygons, signed_distance
 from riskmap.lattice import Lattice
 from riskmap.prediction import Prediction
-from riskmap.types import NDArrayBool, NDArrayF32, NDArrayF64
+from riskmap.types import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayInt
 
 D_SDF_MAX = 3.0  # m (the hand-set risk there is 2 * exp(-6) = 0.005)
 D_TL_NONE = 100.0  # m
 STOP_LINE_MARGIN = 0.5  # m
 STOP_LINE_MIN_FACING = 0.5  # cos of the largest angle between the ego heading and a line normal
+BLOCK_ELEMENTS = 1 << 21  # elements per block of a gate's temporaries (8 MB of float32)
+PAIR_BLOCK = 1 << 15  # (sample, step, agent) triples integrated per block (x modes)
 GATE_SIGMAS = 3.5  # agent Gaussians are ignored beyond this many sigmas from the footprint
 RED, YELLOW = 0, 1  # LIGHT_STATES codes
 STOP_DECEL = {RED: 6.0, YELLOW: 3.0}  # m/s^2: a line is binding when the ego can stop before it
@@ -116,31 +118,36 @@ def obstacle_distance(
         return out
     fp = CircleFootprint.for_box(float(ctx.ego_size[0]), float(ctx.ego_size[1]))
     polys, _ = pad_polygons(ctx.obstacles)  # (O, V, 2)
+    n_obs, V = polys.shape[:2]
     centre = polys.mean(axis=1)  # (O, 2)
     radius = np.max(np.linalg.norm(polys - centre[:, None], axis=-1), axis=1)  # (O,)
-    reach = radius + float(ctx.ego_size[0]) / 2 + fp.radius + D_SDF_MAX
+    reach = (radius + float(ctx.ego_size[0]) / 2 + fp.radius + D_SDF_MAX) ** 2
+    circle_reach = (radius + fp.radius + D_SDF_MAX) ** 2
     px, py = xy[..., 0].astype(np.float32), xy[..., 1].astype(np.float32)  # (S, T)
-    dx = px[..., None] - centre[:, 0].astype(np.float32)  # (S, T, O)
-    dy = py[..., None] - centre[:, 1].astype(np.float32)
-    near = dx * dx + dy * dy < (reach**2).astype(np.float32)
-    if skip is not None:
-        near &= ~skip[:, None, None]
-    s_i, t_i, o_i = np.nonzero(near)
-    if len(s_i) == 0:
-        return out
-    circles = fp.centres(xy[s_i, t_i], yaw[s_i, t_i])  # (K, n, 2)
-    k, n = circles.shape[:2]
-    # a circle farther from the obstacle's centre than its radius + the circle's + D_SDF_MAX
-    # is beyond the clip value whatever the polygon's shape: only the others are measured
-    cx, cy = circles[..., 0] - centre[o_i, 0:1], circles[..., 1] - centre[o_i, 1:2]  # (K, n)
-    close = cx * cx + cy * cy < ((radius[o_i] + fp.radius + D_SDF_MAX) ** 2)[:, None]
-    c_k, c_n = np.nonzero(close)
-    sd = np.full((k, n), D_SDF_MAX + fp.radius)
-    sd[c_k, c_n] = signed_distance(circles[c_k, c_n], polys[o_i[c_k]])
-    sd = sd.min(axis=1) - fp.radius
-    dense = np.full((S, T, len(polys)), D_SDF_MAX)
-    dense[s_i, t_i, o_i] = sd  # each (point, obstacle) pair appears once
-    return np.minimum(out, dense.min(axis=2))
+    cx32, cy32 = centre[:, 0].astype(np.float32), centre[:, 1].astype(np.float32)
+    rows = np.arange(S) if skip is None else np.flatnonzero(~skip)
+    flat = out.reshape(-1)
+    for block in row_blocks(len(rows), T * n_obs):  # the gate's (rows, T, O) arrays stay bounded
+        rb = rows[block]
+        dx = px[rb][..., None] - cx32  # (b, T, O)
+        dy = py[rb][..., None] - cy32
+        s_i, t_i, o_i = np.nonzero(dx * dx + dy * dy < reach.astype(np.float32))
+        if len(s_i) == 0:
+            continue
+        s_i = rb[s_i]
+        circles = fp.centres(xy[s_i, t_i], yaw[s_i, t_i])  # (K, n, 2)
+        # a circle farther from the obstacle's centre than its radius + the circle's +
+        # D_SDF_MAX is beyond the clip value whatever the polygon's shape: only the others are
+        # measured, in blocks of at most BLOCK_ELEMENTS (circle, vertex) pairs
+        cx, cy = circles[..., 0] - centre[o_i, 0:1], circles[..., 1] - centre[o_i, 1:2]
+        c_k, c_n = np.nonzero(cx * cx + cy * cy < circle_reach[o_i][:, None])
+        sd = np.full(circles.shape[:2], D_SDF_MAX + fp.radius)
+        for part in row_blocks(len(c_k), V, BLOCK_ELEMENTS // 4):  # (K, V) float64 temporaries
+            k, n = c_k[part], c_n[part]
+            sd[k, n] = signed_distance(circles[k, n], polys[o_i[k]])
+        # the closest circle, then the closest obstacle of each point
+        np.minimum.at(flat, s_i * T + t_i, sd.min(axis=1) - fp.radius)
+    return out
 
 
 def light_distance(
@@ -403,6 +410,14 @@ def _octagon(
     return vx, vy
 
 
+def row_blocks(rows: int, per_row: int, budget: int | None = None) -> list[slice]:
+    """Slices of ``range(rows)`` whose ``len * per_row`` stays within ``budget`` elements
+    (``BLOCK_ELEMENTS`` if None; one row at least), so that a measurement's temporaries are
+    bounded whatever the request holds."""
+    step = max(1, (BLOCK_ELEMENTS if budget is None else budget) // max(per_row, 1))
+    return [slice(i, min(i + step, rows)) for i in range(0, rows, step)]
+
+
 def collision_probability(
     ctx: DrivingContext, pred: Prediction, lat: Lattice, skip: NDArrayBool | None = None
 ) -> NDArrayF64:
@@ -415,7 +430,9 @@ def collision_probability(
     deviations outside the octagon's bounding box along either ego axis (its mass there is
     below 5e-4). Agents combine as independent: 1 - prod(1 - P_agent). Samples marked in
     ``skip`` (S,) bool (the infeasible ones, which the planner excludes anyway) are not
-    evaluated and get 0.
+    evaluated and get 0. The gate runs over blocks of samples and the integration over blocks
+    of triples (``BLOCK_ELEMENTS``, ``PAIR_BLOCK``), so memory stays bounded (~100 MB) even for
+    2500 samples among 128 agents.
     """
     xy, yaw = lat.xy[:, 1:], lat.yaw[:, 1:]
     S, T = yaw.shape
@@ -440,15 +457,6 @@ def collision_probability(
     n_i, t_i = np.nonzero(near_box)
     if len(n_i) == 0:
         return np.zeros((S, T))
-    rows = np.flatnonzero(live)
-    c = centre[n_i, t_i].astype(np.float32)  # (K, 2)
-    gx = xy[rows][:, t_i, 0].astype(np.float32) - c[:, 0]  # (S_live, K)
-    gy = xy[rows][:, t_i, 1].astype(np.float32) - c[:, 1]
-    d2 = gx * gx + gy * gy
-    s_c, k_c = np.nonzero(d2 < (gate[n_i, t_i] ** 2)[None].astype(np.float32))
-    if len(s_c) == 0:
-        return np.zeros((S, T))
-    s_c, n_c, t_c = rows[s_c], n_i[k_c], t_i[k_c]
     M = pred.num_modes
     # per (agent, mode, step), one row each: mean, covariance entries, heading cos / sin, half
     # extents, mode probability (so that one gather fetches them all)
@@ -472,12 +480,48 @@ def collision_probability(
     # per (sample, step): position and heading cos / sin
     point_rows = np.stack((xy[..., 0], xy[..., 1], np.cos(yaw), np.sin(yaw))).reshape(4, S * T)
     mode_ok = pred.probs > 1e-4  # (N, M)
+    rows = np.flatnonzero(live)
+    c = centre[n_i, t_i].astype(np.float32)  # (K, 2)
+    gate2 = (gate[n_i, t_i] ** 2)[None].astype(np.float32)
+    log_free = np.zeros(S * T)  # sum over agents of log(1 - P_agent), per (sample, step)
+    for block in row_blocks(len(rows), len(n_i)):
+        rb = rows[block]
+        gx = xy[rb][:, t_i, 0].astype(np.float32) - c[:, 0]  # (block, K)
+        gy = xy[rb][:, t_i, 1].astype(np.float32) - c[:, 1]
+        s_c, k_c = np.nonzero(gx * gx + gy * gy < gate2)
+        s_c, n_c, t_c = rb[s_c], n_i[k_c], t_i[k_c]
+        for part in row_blocks(len(s_c), M, PAIR_BLOCK * M):
+            _add_log_free(
+                log_free, s_c[part], n_c[part], t_c[part], mode_rows, point_rows, mode_ok,
+                ego_half, (S, T, M),
+            )  # fmt: skip
+    return -np.expm1(log_free.reshape(S, T))
+
+
+def _add_log_free(
+    log_free: NDArrayF64,
+    s_c: NDArrayInt,
+    n_c: NDArrayInt,
+    t_c: NDArrayInt,
+    mode_rows: NDArrayF64,
+    point_rows: NDArrayF64,
+    mode_ok: NDArrayBool,
+    ego_half: tuple[float, float],
+    dims: tuple[int, int, int],
+) -> None:
+    """Add log(1 - P_agent) of C distinct (sample, step, agent) triples ``s_c, t_c, n_c`` (C,)
+    to ``log_free`` (S * T,), in place. ``mode_rows`` (10, N * M * T) and ``point_rows``
+    (4, S * T) are :func:`collision_probability`'s packed agent-mode and sample-point rows
+    (ego frame at t = 0, m, rad), ``mode_ok`` (N, M) the modes worth integrating."""
+    S, T, M = dims
+    C = len(s_c)
+    if C == 0:
+        return
     # expand over the modes worth integrating
     take = mode_ok[n_c].ravel()  # (C * M,)
-    s_m = np.repeat(s_c, M)[take]
-    t_m = np.repeat(t_c, M)[take]
-    n_m = np.repeat(n_c, M)[take]
-    m_m = np.tile(np.arange(M), len(s_c))[take]
+    triple = np.repeat(np.arange(C), M)[take]
+    m_m = np.tile(np.arange(M), C)[take]
+    s_m, t_m, n_m = s_c[triple], t_c[triple], n_c[triple]
     g = s_m * T + t_m  # into the (S, T) arrays
     mr = np.take(mode_rows, (n_m * M + m_m) * T + t_m, axis=1)  # (10, K)
     pr = np.take(point_rows, g, axis=1)  # (4, K)
@@ -500,18 +544,16 @@ def collision_probability(
     keep = (np.abs(mx) - ext_x < PRUNE_Z * np.sqrt(cxx)) & (
         np.abs(my) - ext_y < PRUNE_Z * np.sqrt(cyy)
     )
-    if not np.any(keep):
-        return np.zeros((S, T))
     k = np.flatnonzero(keep)
+    if len(k) == 0:
+        return
     vx, vy = _octagon(ego_half, mr[7:9, k].T, c_rel[k], s_rel[k])
     p = _polygon_mass(vx - mx[k, None], vy - my[k, None], cxx[k], cxy[k], cyy[k]) * mr[9, k]
-    # per (sample, step, agent) mixture probability, then 1 - prod over agents
-    key = g[k] * N + n_m[k]
-    per_agent = np.bincount(key, weights=p, minlength=S * T * N)
+    # per triple the mixture probability, then log(1 - P_agent) summed per (sample, step)
+    per_agent = np.bincount(triple[k], weights=p, minlength=C)
     hit = np.flatnonzero(per_agent)
     lf = np.log1p(-np.minimum(per_agent[hit], 1.0 - 1e-12))
-    total = np.bincount(hit // N, weights=lf, minlength=S * T).reshape(S, T)
-    return -np.expm1(total)
+    log_free += np.bincount(s_c[hit] * T + t_c[hit], weights=lf, minlength=S * T)
 
 
 def braking_extrapolation(ctx: DrivingContext) -> tuple[NDArrayF64, NDArrayF64, NDArrayBool]:

@@ -29,6 +29,25 @@ def pad_polygons(polygons: list[NDArrayF64]) -> tuple[NDArrayF64, NDArrayBool]:
     return out, mask
 
 
+def enclosing_polygon(points: NDArrayF64, sides: int) -> NDArrayF64:
+    """The ``sides``-gon of supporting lines around a point set: (sides, 2), counter-clockwise.
+
+    Side i lies on the supporting line of ``points`` (P, 2) with outward normal at angle
+    2 pi i / sides, so the polygon contains the points' convex hull (a concave outline is filled
+    in) and lies within ``w * (1 / cos(pi / sides) - 1)`` of it for a hull of width w (0.5 % at
+    32 sides). Vertex i is where sides i and i + 1 meet. Same frame and units as ``points``.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    theta = 2.0 * np.pi * np.arange(sides) / sides
+    u = np.stack((np.cos(theta), np.sin(theta)), axis=-1)  # (K, 2) outward normals
+    h = np.max(pts @ u.T, axis=0)  # (K,) support values
+    u1, h1 = np.roll(u, -1, axis=0), np.roll(h, -1)
+    det = u[:, 0] * u1[:, 1] - u[:, 1] * u1[:, 0]  # sin(2 pi / K) > 0
+    x = (h * u1[:, 1] - h1 * u[:, 1]) / det
+    y = (u[:, 0] * h1 - u1[:, 0] * h) / det
+    return np.stack((x, y), axis=-1)
+
+
 def signed_distance(points: NDArrayF64, polygons: NDArrayF64) -> NDArrayF64:
     """Signed distance from points to padded polygons, negative inside.
 

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+import riskmap.measurements as meas
 from riskmap.context import DrivingContext
 from riskmap.lattice import Lattice, sample_lattice
 from riskmap.measurements import (
@@ -300,3 +301,36 @@ def test_braking_extrapolation_stops_a_braking_agent_where_its_deceleration_take
     b = order[0]
     np.testing.assert_allclose(end[b], [30.0 + 6.0**2 / (2 * 3.0), 0.0], atol=0.05)
     np.testing.assert_allclose(vel[b], [0.0, 0.0], atol=1e-9)
+
+
+def test_blocked_evaluation_equals_one_pass(monkeypatch: pytest.MonkeyPatch) -> None:
+    """P_col and d_sdf bound their temporaries by evaluating blocks of samples and of pairs;
+    with blocks of a few elements (dozens of blocks) the result is the one-block result."""
+    rng = np.random.default_rng(5)
+    agents = [
+        {"id": f"a{j}", "x": float(rng.uniform(-10, 60)), "y": float(rng.uniform(-1, 5)),
+         "vx": float(rng.uniform(0, 12))}
+        for j in range(12)
+    ]  # fmt: skip
+    doc = straight_road(
+        lanes=2, ego_speed=9.0, agents=agents, obstacles=[(30.0, 3.5, 4.5, 2.0), (45, 0, 3, 2)]
+    )
+    ctx = DrivingContext.from_request(doc)
+    lat = sample_lattice(ctx, 400)
+    pred = constant_velocity(ctx)
+    xy, yaw = lat.xy[:, 1:], lat.yaw[:, 1:]
+    p_one = collision_probability(ctx, pred, lat)
+    sdf_one = meas.obstacle_distance(ctx, xy, yaw)
+    assert p_one.max() > 0.5 and sdf_one.min() < 0.0  # both measurements have work to do
+    monkeypatch.setattr(meas, "BLOCK_ELEMENTS", 4000)
+    monkeypatch.setattr(meas, "PAIR_BLOCK", 50)
+    assert len(meas.row_blocks(lat.count, 30 * 12)) > 20
+    np.testing.assert_allclose(collision_probability(ctx, pred, lat), p_one, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(meas.obstacle_distance(ctx, xy, yaw), sdf_one)
+
+
+def test_row_blocks_cover_every_row_once_within_the_budget() -> None:
+    blocks = meas.row_blocks(1000, 7, 100)
+    assert [b.start for b in blocks] == list(range(0, 1000, 14)) and blocks[-1].stop == 1000
+    assert meas.row_blocks(3, 10**9, 100) == [slice(0, 1), slice(1, 2), slice(2, 3)]  # a row each
+    assert meas.row_blocks(0, 5) == []
