@@ -651,7 +651,7 @@ class PlanningRuntime:
             planning_ms_per_sample_unit_by_agents={
                 k: round(v, 5) for k, v in self.estimator.rates().items()
             },
-            agent_factor=f"1 + {AGENT_WEIGHT:g} ln(1 + agents)",
+            agent_factor=f"1 + {AGENT_WEIGHT:g} * ln(1 + agents)",
             budget_ms=s.budget_ms,
             min_samples=s.min_samples,
             threads=s.threads,

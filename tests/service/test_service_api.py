@@ -543,6 +543,10 @@ def test_model_info(client: httpx.Client) -> None:
     assert info["ready"] is True
     assert len(info["warmup"]["total_ms"]) == 3
     assert info["limits"]["max_agents"] == MAX_AGENTS
+    # the deadline estimate: learnt from the warm-up scene (4 agents) at least
+    rates = info["planning_ms_per_sample_unit_by_agents"]
+    assert "4-15" in rates and all(v > 0 for v in rates.values())
+    assert info["agent_factor"] == "1 + 1 * ln(1 + agents)"
 
 
 def test_openapi_has_the_plan_schemas(client: httpx.Client) -> None:
