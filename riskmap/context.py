@@ -30,7 +30,7 @@ from riskmap.contract import (
 )
 from riskmap.errors import RequestError
 from riskmap.geometry.polygon import enclosing_polygon
-from riskmap.geometry.polyline import DEDUPE_EPS, ReferenceLine
+from riskmap.geometry.polyline import DEDUPE_EPS, ReferenceLine, arc_length
 from riskmap.geometry.se2 import SE2, wrap_angle
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
@@ -280,7 +280,7 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
         )
     route_points = to_ego([r.centerline for r in m.route], "route", "centerline", 2)
     for i, pts in enumerate(route_points):  # each is resampled every 0.5 m: bound its length
-        length = float(np.sum(np.hypot(*np.diff(pts, axis=0).T)))
+        length = float(arc_length(pts)[-1])
         if length > POLYLINE_LENGTH_LIMIT_M:
             raise RequestError.single(
                 ("map", "route", i, "centerline"),

@@ -121,7 +121,7 @@ def obstacle_distance(
     n_obs, V = polys.shape[:2]
     centre = polys.mean(axis=1)  # (O, 2)
     radius = np.max(np.linalg.norm(polys - centre[:, None], axis=-1), axis=1)  # (O,)
-    reach = (radius + float(ctx.ego_size[0]) / 2 + fp.radius + D_SDF_MAX) ** 2
+    reach = ((radius + float(ctx.ego_size[0]) / 2 + fp.radius + D_SDF_MAX) ** 2).astype(np.float32)
     circle_reach = (radius + fp.radius + D_SDF_MAX) ** 2
     px, py = xy[..., 0].astype(np.float32), xy[..., 1].astype(np.float32)  # (S, T)
     cx32, cy32 = centre[:, 0].astype(np.float32), centre[:, 1].astype(np.float32)
@@ -131,14 +131,14 @@ def obstacle_distance(
         rb = rows[block]
         dx = px[rb][..., None] - cx32  # (b, T, O)
         dy = py[rb][..., None] - cy32
-        s_i, t_i, o_i = np.nonzero(dx * dx + dy * dy < reach.astype(np.float32))
+        s_i, t_i, o_i = np.nonzero(dx * dx + dy * dy < reach)
         if len(s_i) == 0:
             continue
         s_i = rb[s_i]
         circles = fp.centres(xy[s_i, t_i], yaw[s_i, t_i])  # (K, n, 2)
         # a circle farther from the obstacle's centre than its radius + the circle's +
         # D_SDF_MAX is beyond the clip value whatever the polygon's shape: only the others are
-        # measured, in blocks of at most BLOCK_ELEMENTS (circle, vertex) pairs
+        # measured, in blocks of at most BLOCK_ELEMENTS / 4 (circle, vertex) pairs
         cx, cy = circles[..., 0] - centre[o_i, 0:1], circles[..., 1] - centre[o_i, 1:2]
         c_k, c_n = np.nonzero(cx * cx + cy * cy < circle_reach[o_i][:, None])
         sd = np.full(circles.shape[:2], D_SDF_MAX + fp.radius)
@@ -493,7 +493,7 @@ def collision_probability(
         for part in row_blocks(len(s_c), M, PAIR_BLOCK * M):
             _add_log_free(
                 log_free, s_c[part], n_c[part], t_c[part], mode_rows, point_rows, mode_ok,
-                ego_half, (S, T, M),
+                ego_half, T,
             )  # fmt: skip
     return -np.expm1(log_free.reshape(S, T))
 
@@ -507,13 +507,14 @@ def _add_log_free(
     point_rows: NDArrayF64,
     mode_ok: NDArrayBool,
     ego_half: tuple[float, float],
-    dims: tuple[int, int, int],
+    T: int,
 ) -> None:
     """Add log(1 - P_agent) of C distinct (sample, step, agent) triples ``s_c, t_c, n_c`` (C,)
     to ``log_free`` (S * T,), in place. ``mode_rows`` (10, N * M * T) and ``point_rows``
     (4, S * T) are :func:`collision_probability`'s packed agent-mode and sample-point rows
-    (ego frame at t = 0, m, rad), ``mode_ok`` (N, M) the modes worth integrating."""
-    S, T, M = dims
+    (ego frame at t = 0, m, rad), ``mode_ok`` (N, M) the modes worth integrating, ``T`` the
+    steps per sample."""
+    M = mode_ok.shape[1]
     C = len(s_c)
     if C == 0:
         return
@@ -553,7 +554,7 @@ def _add_log_free(
     per_agent = np.bincount(triple[k], weights=p, minlength=C)
     hit = np.flatnonzero(per_agent)
     lf = np.log1p(-np.minimum(per_agent[hit], 1.0 - 1e-12))
-    log_free += np.bincount(s_c[hit] * T + t_c[hit], weights=lf, minlength=S * T)
+    log_free += np.bincount(s_c[hit] * T + t_c[hit], weights=lf, minlength=log_free.size)
 
 
 def braking_extrapolation(ctx: DrivingContext) -> tuple[NDArrayF64, NDArrayF64, NDArrayBool]:

@@ -351,6 +351,12 @@ def agent_factor(agents: int) -> float:
     return 1.0 + AGENT_WEIGHT * math.log1p(max(agents, 0))
 
 
+AGENT_CLASS_NAMES = tuple(
+    f"{lo}" if hi == lo + 1 else (f"{lo}+" if hi is None else f"{lo}-{hi - 1}")
+    for lo, hi in zip(AGENT_CLASSES, (*AGENT_CLASSES[1:], None), strict=True)
+)  # "0", "1-3", "4-15", "16-47", "48+"
+
+
 def agent_class(agents: int) -> int:
     """Index of the class of ``agents`` in ``AGENT_CLASSES`` (0; 1-3; 4-15; 16-47; 48+)."""
     return max(bisect.bisect_right(AGENT_CLASSES, agents) - 1, 0)
@@ -385,14 +391,9 @@ class SampleRateEstimator:
         return math.nan if self._last is None else self._last
 
     def rates(self) -> dict[str, float]:
-        """ms per sample unit per learnt agent class, keyed "0", "1-3", ..., "48+"."""
-        edges = (*AGENT_CLASSES[1:], None)
-        names = [
-            f"{lo}" if hi == lo + 1 else (f"{lo}+" if hi is None else f"{lo}-{hi - 1}")
-            for lo, hi in zip(AGENT_CLASSES, edges, strict=True)
-        ]
+        """ms per sample unit per learnt agent class, keyed by ``AGENT_CLASS_NAMES``."""
         with self._lock:
-            return {names[c]: r for c, r in sorted(self._plan.items())}
+            return {AGENT_CLASS_NAMES[c]: r for c, r in sorted(self._plan.items())}
 
     def update(self, plan_ms: float, post_ms: float, samples: int, agents: int, level: str) -> None:
         if samples <= 0:
