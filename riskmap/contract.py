@@ -172,6 +172,10 @@ class PlanOptions(_Strict):
     return_: ReturnLevel = Field(default="summary", alias="return")
     output_frame: OutputFrame = "map"
     deadline_ms: float | None = Field(default=None, gt=0.0, le=10_000.0)
+    predictions: bool = Field(
+        default=False,
+        description="Also answer the agents' predicted modes ('predictions', docs/api.md).",
+    )
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, populate_by_name=True)
 
@@ -266,6 +270,19 @@ class SampleSet(BaseModel):
     )
 
 
+class PredictionSet(BaseModel):
+    """The agents' predicted futures the plan was made against (``options.predictions``): per
+    agent M modes of 30 bivariate Gaussians at t = 0.1 ... 3.0 s, in the output frame."""
+
+    agent_ids: list[str] = Field(description="(N,) the predicted agents (after the agent limit).")
+    probs: list[list[float]] = Field(description="(N, M) mode probabilities.")
+    mean: list[list[list[tuple[float, float]]]] = Field(description="(N, M, 30, 2) means, m.")
+    sigma: list[list[list[tuple[float, float]]]] = Field(
+        description="(N, M, 30, 2) standard deviations along the frame's x and y, m."
+    )
+    rho: list[list[list[float]]] = Field(description="(N, M, 30) correlation of x and y.")
+
+
 class Timing(BaseModel):
     decode: float = 0.0
     context: float = 0.0
@@ -286,6 +303,7 @@ class PlanResponse(BaseModel):
     )
     selected_index: int = Field(description="Index into samples; -1 for a fallback trajectory.")
     samples: SampleSet | None = None
+    predictions: PredictionSet | None = None
     timing_ms: Timing = Field(default_factory=Timing)
 
 

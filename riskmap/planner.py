@@ -29,7 +29,7 @@ from riskmap.lattice import (
     sample_lattice,
 )
 from riskmap.measurements import D_TL_NONE, Measurements, measure
-from riskmap.prediction import Prediction, constant_velocity
+from riskmap.prediction import Prediction, constant_velocity, prediction_document
 from riskmap.types import NDArrayBool, NDArrayF64
 
 P_COL_MAX = 0.5  # samples whose collision probability exceeds this at any step are excluded
@@ -284,10 +284,12 @@ def build_response(
     status: str | None = None,
     warnings: list[str] | None = None,
     timing_ms: dict[str, float] | None = None,
+    prediction: Prediction | None = None,
 ) -> dict[str, Any]:
     """The plan-v1 response document (plain lists and floats, ready for JSON or msgpack).
 
-    Positions are returned in the request's map frame unless ``frame == "ego"``.
+    Positions are returned in the request's map frame unless ``frame == "ego"``. ``prediction``
+    (where given, for ``options.predictions``) is answered as ``predictions``.
     """
     traj = result.trajectory.copy()
     if frame == "map":
@@ -322,6 +324,9 @@ def build_response(
             samples["points"] = pts.tolist()
             samples["point_risk"] = c.point_risk.tolist()
         doc["samples"] = samples
+    if prediction is not None:
+        pose = ctx.pose if frame == "map" else None
+        doc["predictions"] = prediction_document(prediction, ctx.agent_ids, pose)
     doc["timing_ms"] = dict(timing_ms or {})
     return doc
 
@@ -364,6 +369,7 @@ def plan_request(
         return_level=req.options.return_,
         frame=req.options.output_frame,
         timing_ms=timing,
+        prediction=pred if req.options.predictions else None,
     )
 
 

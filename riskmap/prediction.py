@@ -8,11 +8,13 @@ correlation rho, plus mode probabilities. All positions are in the ego frame at 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from riskmap.context import HISTORY_T, DrivingContext
 from riskmap.contract import DT, TRAJECTORY_STEPS
+from riskmap.geometry.se2 import SE2
 from riskmap.types import NDArrayBool, NDArrayF64
 
 FUTURE_STEPS = TRAJECTORY_STEPS
@@ -81,6 +83,38 @@ class Prediction:
         moving = np.hypot(steps[..., 0], steps[..., 1]) > 0.05
         ang = np.arctan2(steps[..., 1], steps[..., 0])
         return np.where(moving, ang, np.asarray(fallback_yaw)[:, None, None])
+
+
+def prediction_document(
+    pred: Prediction, agent_ids: list[str], pose: SE2 | None = None
+) -> dict[str, Any]:
+    """The response's ``predictions`` (plain lists, ``docs/api.md``) of ``pred`` (ego frame).
+
+    ``pose`` (ego -> map) moves the means into the map frame and rotates each covariance
+    (``R S R^T``; sigma and rho are re-derived from it); None keeps the ego frame.
+
+    Returns:
+        ``agent_ids`` (N,), ``probs`` (N, M), ``mean`` (N, M, 30, 2) m, ``sigma`` (N, M, 30, 2)
+        m along the frame's axes, ``rho`` (N, M, 30).
+    """
+    mu, sigma, rho = pred.mu, pred.sigma, pred.rho
+    if pose is not None:
+        mu = pose.transform_points(mu)
+        sxx, syy = sigma[..., 0] ** 2, sigma[..., 1] ** 2
+        sxy = rho * sigma[..., 0] * sigma[..., 1]
+        c, s = np.cos(pose.yaw), np.sin(pose.yaw)
+        nxx = c * c * sxx - 2.0 * c * s * sxy + s * s * syy
+        nyy = s * s * sxx + 2.0 * c * s * sxy + c * c * syy
+        nxy = c * s * (sxx - syy) + (c * c - s * s) * sxy
+        sigma = np.stack((np.sqrt(nxx), np.sqrt(nyy)), axis=-1)
+        rho = np.clip(nxy / (sigma[..., 0] * sigma[..., 1]), -0.999999, 0.999999)
+    return {
+        "agent_ids": list(agent_ids),
+        "probs": pred.probs.tolist(),
+        "mean": mu.tolist(),
+        "sigma": sigma.tolist(),
+        "rho": rho.tolist(),
+    }
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,8 @@ STAGE_BUCKETS: tuple[float, ...] = (
     1.0,
     2.5,
 )
+# samples per plan: the lattice sizes of the contract (10 ... 2500) and what a deadline leaves
+SAMPLE_BUCKETS: tuple[float, ...] = (10, 25, 50, 100, 150, 200, 300, 400, 600, 900, 1500, 2500)
 PLAN_PATHS = frozenset({"/v1/plan", "/plan"})
 CONTENT_TYPE = CONTENT_TYPE_LATEST
 
@@ -47,6 +49,8 @@ class ServiceMetrics:
     ``riskmap_plan_requests_total{code,encoding}``, ``riskmap_plan_in_flight``,
     ``riskmap_plan_over_budget_total``, ``riskmap_plan_status_total{status}``,
     ``riskmap_plan_degraded_total{reason}``, ``riskmap_plan_shed_total``,
+    ``riskmap_plan_samples{kind}`` (histogram of samples per successful plan: ``requested``,
+    ``planned``),
     ``riskmap_planning_ms_per_sample``, ``riskmap_ready`` and ``riskmap_model_info``.
     """
 
@@ -86,6 +90,13 @@ class ServiceMetrics:
         self.shed = Counter(
             "riskmap_plan_shed", "Plan requests shed with 503 (overload).", registry=r
         )
+        self.samples = Histogram(
+            "riskmap_plan_samples",
+            "Samples per successful plan: requested (options.num_samples) and planned.",
+            ["kind"],
+            buckets=SAMPLE_BUCKETS,
+            registry=r,
+        )
         self.ms_per_sample = Gauge(
             "riskmap_planning_ms_per_sample",
             "Running estimate of planning milliseconds per sample unit (see docs/service.md).",
@@ -97,6 +108,8 @@ class ServiceMetrics:
             self.stage_seconds.labels(stage)
         for status in ("ok", "degraded", "fallback"):
             self.status.labels(status)
+        for kind in ("requested", "planned"):
+            self.samples.labels(kind)
 
     def bind(self, ready: Callable[[], bool], ms_per_sample: Callable[[], float]) -> None:
         """Read readiness and the sample-rate estimate from the runtime at scrape time."""
@@ -106,6 +119,10 @@ class ServiceMetrics:
     def observe_stages(self, timing_ms: dict[str, float]) -> None:
         for stage in STAGES:
             self.stage_seconds.labels(stage).observe(timing_ms.get(stage, 0.0) / 1e3)
+
+    def observe_samples(self, requested: int, planned: int) -> None:
+        self.samples.labels("requested").observe(requested)
+        self.samples.labels("planned").observe(planned)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
@@ -152,6 +169,7 @@ class PlanMetricsMiddleware:
 __all__ = [
     "CONTENT_TYPE",
     "PLAN_PATHS",
+    "SAMPLE_BUCKETS",
     "STAGES",
     "STAGE_BUCKETS",
     "PlanMetricsMiddleware",

@@ -133,6 +133,7 @@ async def handle_plan(
                 500, "internal error while planning; the request was dropped"
             ) from None
     metrics.observe_stages(outcome.timing_ms)
+    metrics.observe_samples(outcome.requested_samples, outcome.samples)
     metrics.status.labels(outcome.status).inc()
     for reason in outcome.degraded:
         metrics.degraded.labels(reason).inc()

@@ -610,6 +610,7 @@ class PlanningRuntime:
             frame=opts.output_frame,
             status=status,
             warnings=warnings,
+            prediction=inference.prediction if opts.predictions else None,
         )
         out.pop("timing_ms", None)
         head = codecs.encode_open(out, response.encoding)
