@@ -4,8 +4,10 @@ Subcommands:
 
 - ``plan FILE [--full] [--png OUT.png] [--json OUT]``: post one request (JSON file, ``-`` for
   standard input), print a summary; ``--png`` draws the risk map from a ``full`` answer.
-- ``replay --source {av2-motion,av2-sensor,lyft} PATH [--rate 10] [--frames N] [--json OUT]``:
-  stream a logged scene frame by frame (open loop), report latency and open-loop metrics.
+- ``replay --source {av2-motion,av2-sensor,lyft} PATH [--rate 10] [--frames N] [--json OUT]
+  [--record FILE.mcap] [--live [--live-port 8765]]``: stream a logged scene frame by frame (open
+  loop), report latency and open-loop metrics; record every frame for Foxglove (an MCAP file,
+  a live WebSocket view, or both; ``clients/recording.py``).
 - ``load [--concurrency N | --rate R] [--duration S] [--count N] [--request FILE] [--json OUT]``:
   a bounded load test; latency percentiles, errors by status, throughput.
 - ``health``: ``/healthz``, ``/readyz`` and ``/v1/model`` of the service.
@@ -155,6 +157,28 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------
 # replay
 # ---------------------------------------------------------------------------------------------
+def _recorder(args: argparse.Namespace, scene: Any) -> Any:
+    """The recorder ``--record`` / ``--live`` ask for (None without either)."""
+    if args.record is None and not args.live:
+        return None
+    try:
+        from clients.recording import Recorder
+    except ImportError as exc:
+        raise CliError(f"--record and --live need the 'recording' extra: {exc}") from None
+    meta = {"scene_id": scene.scene_id, "source": scene.source, "path": args.path, "url": args.url}
+    try:
+        return Recorder(
+            args.record,
+            live=args.live,
+            host=args.live_host,
+            port=args.live_port,
+            allow_overwrite=True,
+            metadata=meta,
+        )
+    except (OSError, RuntimeError) as exc:
+        raise CliError(f"cannot record: {exc}") from None
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
     from clients.replay import format_report, read_scene, replay
     from riskmap.scene import SceneError
@@ -166,6 +190,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise CliError(f"reading {args.source} logs needs the 'data' extra: {exc}") from None
     out = _text_stream(args)
+    recorder = _recorder(args, scene)
 
     def progress(rec: dict[str, Any]) -> None:
         if args.verbose:
@@ -175,20 +200,34 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             lat_s = "" if lat is None else f"{lat:.1f} ms"
             print(f"  k {rec['k']:4d}  {what:9s} {lat_s}{extra}", file=out)
 
-    with _client(args, retries=0) as client:
-        if args.wait_ready:
-            client.wait_ready(args.wait_ready)
-        report = replay(
-            scene,
-            client,
-            rate=args.rate,
-            frames=args.frames,
-            history=args.history,
-            num_samples=args.num_samples,
-            on_frame=progress,
-        )
+    try:
+        with _client(args, retries=0) as client:
+            if args.wait_ready:
+                client.wait_ready(args.wait_ready)
+            report = replay(
+                scene,
+                client,
+                rate=args.rate,
+                frames=args.frames,
+                history=args.history,
+                num_samples=args.num_samples,
+                on_frame=progress,
+                recorder=recorder,
+            )
+    finally:
+        if recorder is not None:
+            recorder.close()
     report = {"path": str(args.path), "url": args.url, "encoding": args.encoding, **report}
     print(format_report(report), file=out)
+    if recorder is not None:
+        r = report["recording"]
+        where = [str(args.record)] if args.record else []
+        where += [f"live ws://{args.live_host}:{recorder.live_port}"] if args.live else []
+        print(
+            f"  recorded {r['cycles']} cycles ({r['bytes'] / 1e6:.1f} MB of messages) to "
+            f"{' and '.join(where)}; recorder p50 {r['cycle_ms']['p50']:.1f} ms per cycle",
+            file=out,
+        )
     if args.json is not None:
         _write_json(report, args.json)
     if report["frames"] == 0:
@@ -304,6 +343,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--wait-ready", type=float, default=0.0, metavar="S", help="wait up to S s for /readyz"
     )
     r.add_argument("--json", metavar="OUT", help="write the report ('-': stdout)")
+    g = r.add_argument_group("recording (the 'recording' extra; docs/clients.md)")
+    g.add_argument(
+        "--record", type=Path, metavar="FILE.mcap", help="write every frame to an MCAP file"
+    )
+    g.add_argument("--live", action="store_true", help="serve the frames to Foxglove live")
+    g.add_argument("--live-host", default="127.0.0.1", help="live server address (127.0.0.1)")
+    g.add_argument("--live-port", type=int, default=8765, help="live server port (8765)")
     r.set_defaults(func=_cmd_replay)
 
     ld = sub.add_parser("load", parents=[common], help="a bounded load test")

@@ -23,6 +23,11 @@ errors by status, frames sent late (rate mode: the previous answer came after th
 tick; the frame is then sent at once and the ticks restart from it, so every frame is sent and
 none is sent early), and the metrics' means over the frames (all frames with some logged future, and
 separately the frames with the whole 3 s).
+
+With a :class:`clients.recording.Recorder` (``riskmap-client replay --record FILE.mcap`` and/or
+``--live``), every frame asks for ``return: full`` and the agents' predictions
+(:data:`clients.recording.RECORD_OPTIONS`) and is recorded at its scene time, failed frames
+included (their request and error); the metrics are the same.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -54,6 +59,9 @@ from riskmap.metrics import (
     off_route,
 )
 from riskmap.scene import Scene, SceneError
+
+if TYPE_CHECKING:
+    from clients.recording import Recorder
 
 REPLAY_SOURCES: tuple[str, ...] = ("av2-motion", "av2-sensor", "lyft")
 HORIZON = 30  # steps of the plan (0.1 ... 3.0 s)
@@ -183,6 +191,7 @@ def replay(
     history: int = 16,
     num_samples: int | None = None,
     on_frame: Callable[[dict[str, Any]], None] | None = None,
+    recorder: Recorder | None = None,
 ) -> dict[str, Any]:
     """Stream the frames of ``scene`` to the service and return the JSON-ready report.
 
@@ -195,6 +204,7 @@ def replay(
             frames before them are skipped.
         num_samples: ``options.num_samples`` (the extractor's 400 where None).
         on_frame: called with each frame's record as it is answered.
+        recorder: record every frame (asks for :data:`clients.recording.RECORD_OPTIONS`).
 
     Returns:
         ``scene_id``, ``source``, ``frames_available``, ``frames`` (sent), ``first_frame``,
@@ -204,18 +214,26 @@ def replay(
         ``metrics`` (means over frames with a logged future) and ``metrics_full_horizon``
         (frames whose log covers the whole 3 s), ``per_frame`` (one record per frame: ``k``,
         ``t_s``, ``latency_ms``, ``status`` (with ``warnings`` where there are any) or ``error``
-        and ``detail``, and the metrics).
+        and ``detail``, and the metrics); with a recorder also ``recording`` (``cycles``,
+        ``bytes`` logged, ``cycle_ms``: the recorder's time per frame, count ... max).
     """
     if rate < 0:
         raise ValueError(f"rate must be >= 0 Hz, got {rate}")
     available = frames_with_history(scene, history=history, horizon=None)
     chosen = available if frames is None else available[: max(frames, 0)]
-    opts: dict[str, Any] = {"num_samples": num_samples} if num_samples else {}
+    options: dict[str, Any] = {"return": "summary", "output_frame": "map"}
+    if recorder is not None:
+        from clients.recording import RECORD_OPTIONS
+
+        options.update(RECORD_OPTIONS)
+    if num_samples:
+        options["num_samples"] = num_samples
     period = 1.0 / rate if rate > 0 else 0.0
 
     records: list[dict[str, Any]] = []
     latencies: list[float] = []
     server_total: list[float] = []
+    record_ms: list[float] = []
     statuses: Counter[str] = Counter()
     errors: Counter[str] = Counter()
     late = 0
@@ -231,13 +249,15 @@ def replay(
                 due = time.perf_counter()
             due += period
         request = extract_request(scene, k, history=history)
+        request["options"] = {**(request.get("options") or {}), **options}
         rec: dict[str, Any] = {
             "k": int(k),
             "t_s": round(float(scene.timestamps[k]), 3),
         }
         t_send = time.perf_counter()
+        result: PlanResult | None = None
         try:
-            result = client.plan(request, return_="summary", output_frame="map", **opts)
+            result = client.plan(request)
         except PlanError as exc:
             rec["error"] = str(exc.status)
             rec["detail"] = exc.detail
@@ -265,6 +285,17 @@ def replay(
                 rec.update({key: round(v, 4) for key, v in m.items()})
         if "error" in rec:
             errors[rec["error"]] += 1
+        if recorder is not None:
+            t_rec = time.perf_counter()
+            failed = {"status": rec.get("error"), "detail": rec.get("detail")}
+            recorder.cycle(
+                float(scene.timestamps[k]),
+                request,
+                None if result is None else result.document,
+                latency_ms=rec.get("latency_ms"),
+                error=None if result is not None else failed,
+            )
+            record_ms.append((time.perf_counter() - t_rec) * 1e3)
         records.append(rec)
         if on_frame is not None:
             on_frame(rec)
@@ -272,6 +303,17 @@ def replay(
 
     with_metrics = [r for r in records if "ade" in r]
     full = [r for r in with_metrics if r["horizon_s"] >= FULL_HORIZON_S]
+    recording = (
+        {}
+        if recorder is None
+        else {
+            "recording": {
+                "cycles": recorder.cycles,
+                "bytes": recorder.bytes_logged,
+                "cycle_ms": latency_stats(record_ms),
+            }
+        }
+    )
     return {
         "scene_id": scene.scene_id,
         "source": scene.source,
@@ -289,6 +331,7 @@ def replay(
         "server_total_ms": latency_stats(server_total),
         "metrics": _means(with_metrics),
         "metrics_full_horizon": _means(full),
+        **recording,
         "per_frame": records,
     }
 
