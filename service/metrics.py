@@ -38,6 +38,7 @@ STAGE_BUCKETS: tuple[float, ...] = (
 )
 # samples per plan: the lattice sizes of the contract (10 ... 2500) and what a deadline leaves
 SAMPLE_BUCKETS: tuple[float, ...] = (10, 25, 50, 100, 150, 200, 300, 400, 600, 900, 1500, 2500)
+DEGRADED_REASONS: tuple[str, ...] = ("deadline", "clipped")  # service/runtime.py's reasons
 PLAN_PATHS = frozenset({"/v1/plan", "/plan"})
 CONTENT_TYPE = CONTENT_TYPE_LATEST
 
@@ -110,6 +111,8 @@ class ServiceMetrics:
             self.status.labels(status)
         for kind in ("requested", "planned"):
             self.samples.labels(kind)
+        for reason in DEGRADED_REASONS:
+            self.degraded.labels(reason)
 
     def bind(self, ready: Callable[[], bool], ms_per_sample: Callable[[], float]) -> None:
         """Read readiness and the sample-rate estimate from the runtime at scrape time."""
@@ -168,6 +171,7 @@ class PlanMetricsMiddleware:
 
 __all__ = [
     "CONTENT_TYPE",
+    "DEGRADED_REASONS",
     "PLAN_PATHS",
     "SAMPLE_BUCKETS",
     "STAGES",
