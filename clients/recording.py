@@ -37,6 +37,7 @@ import orjson
 from foxglove.messages import FrameTransform, Grid, SceneUpdate
 
 from clients import recording_scene as scene
+from clients.results import PlanResult
 from riskmap.contract import ErrorResponse, PlanRequest, PlanResponse
 
 # what a recorded cycle must ask the service for: every sample's points and per-point risk
@@ -206,7 +207,7 @@ class Recorder:
         self,
         scene_time: float,
         request: Mapping[str, Any],
-        response: Mapping[str, Any] | None,
+        response: Mapping[str, Any] | PlanResult | None,
         *,
         latency_ms: float | None = None,
         error: Mapping[str, Any] | None = None,
@@ -219,9 +220,10 @@ class Recorder:
                 log time of all its messages and the timestamp in their headers.
             request: the plan-v1 document as sent (map frame). For the samples, the risk map
                 and the predictions it must have asked for :data:`RECORD_OPTIONS`.
-            response: the decoded answer (``PlanResult.document``), or None where the cycle
-                failed (then ``error``, e.g. ``{"status": 503, "detail": "..."}``, is recorded
-                on ``/plan/response`` and ``/plan/timings``).
+            response: the decoded answer (a ``PlanResult``, whose parsed arrays are used, or
+                its ``document``), or None where the cycle failed; then ``error`` (e.g.
+                ``{"status": 503, "detail": "..."}``) is recorded on ``/plan/response`` and
+                ``/plan/timings``.
             latency_ms: the client's round trip, ms.
             extra: the caller's own figures for ``/plan/timings.extra`` (e.g. a simulator step).
 
@@ -235,13 +237,16 @@ class Recorder:
                 f"{self._last_ns / 1e9} s (one recording per episode)"
             )
         t = scene_time
+        parsed = response.samples if isinstance(response, PlanResult) else None
+        if isinstance(response, PlanResult):
+            response = response.document
         builders: list[tuple[str, Callable[[], bytes]]] = [
             ("/tf", lambda: scene.frame_transform(t, request)),
             ("/scene/map", lambda: scene.map_scene(t, request)),
             ("/scene/traffic_lights", lambda: scene.lights_scene(t, request)),
             ("/scene/boxes", lambda: scene.boxes(t, request)),
         ]
-        answer = scene.with_arrays(response or {})
+        answer = scene.with_arrays(response or {}, parsed)
         ok = response is not None and "trajectory" in response
         empty_scene = scene.empty_scene(t)
         builders += [

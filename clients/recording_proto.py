@@ -17,6 +17,7 @@ what this module writes with that schema and compares it with the SDK's own enco
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import cache
 
 import numpy as np
 
@@ -33,8 +34,13 @@ _LINE_TYPE, _LINE_POSE, _LINE_THICKNESS, _LINE_POINTS, _LINE_COLOR, _LINE_COLORS
 _LINE_SCALE_INVARIANT = 4
 
 
+_ONE_BYTE = [bytes((i,)) for i in range(128)]
+
+
 def varint(n: int) -> bytes:
     """Protobuf base-128 varint of a non-negative int."""
+    if 0 <= n < 128:
+        return _ONE_BYTE[n]
     if n < 0:
         raise ValueError(f"varint of a negative number {n}")
     out = bytearray()
@@ -48,6 +54,7 @@ def varint(n: int) -> bytes:
             return bytes(out)
 
 
+@cache
 def key(field: int, wire: int) -> bytes:
     """The tag of ``field`` with wire type ``wire``."""
     return varint((field << 3) | wire)
@@ -144,6 +151,25 @@ def line_records(
     return _sub_messages(_SCENE_ENTITY_LINES, body)
 
 
+def entity_header(
+    sec: int, nsec: int, frame_id: str, eid: str, metadata: Sequence[tuple[str, str]] = ()
+) -> bytes:
+    """The ``SceneEntity`` fields timestamp (1), frame_id (2), id (3) and metadata (6), written
+    directly: for the hundreds of one-line entities of a cycle's samples, where building SDK
+    objects would cost more than the lines themselves."""
+    ts = key(1, VARINT) + varint(sec) + key(2, VARINT) + varint(nsec)
+    out = [
+        length_delimited(1, ts),
+        length_delimited(2, frame_id.encode()),
+        length_delimited(3, eid.encode()),
+    ]
+    out += [
+        length_delimited(6, length_delimited(1, k.encode()) + length_delimited(2, v.encode()))
+        for k, v in metadata
+    ]
+    return b"".join(out)
+
+
 def scene_update(deletions: bytes, entities: Sequence[bytes]) -> bytes:
     """A ``SceneUpdate``: ``deletions`` (the SDK's encoding of a SceneUpdate holding only
     deletions, or b"") followed by each entity's bytes as an ``entities`` record."""
@@ -155,6 +181,7 @@ __all__ = [
     "LINE_LOOP",
     "LINE_STRIP",
     "colors",
+    "entity_header",
     "key",
     "length_delimited",
     "line_records",

@@ -38,7 +38,7 @@ from foxglove.messages import (
     Vector3,
 )
 
-from clients.recording_proto import LINE_LOOP, line_records, scene_update
+from clients.recording_proto import LINE_LOOP, entity_header, line_records, scene_update
 from riskmap.geometry.se2 import SE2
 from riskmap.types import NDArrayF64
 
@@ -116,19 +116,23 @@ def _entity(t: float, frame: str, eid: str, lines: bytes = b"", **fields: Any) -
     return SceneEntity(timestamp=timestamp(t), frame_id=frame, id=eid, **fields).encode() + lines
 
 
-def _lines(lines: Sequence[Any], rgba: Sequence[float], thickness: float, **kw: Any) -> bytes:
-    """Polylines of any lengths (each (P_i, 2)) as ``lines`` records. Lines are batched by
-    the power of two above their length and padded to the batch's longest by repeating their
-    last point (a segment of length 0 draws nothing), so a map is a few numpy passes."""
+def _lines(lines: Sequence[Any], rgba: Any, thickness: float, **kw: Any) -> bytes:
+    """Polylines of any lengths (each (P_i, 2)) as ``lines`` records; ``rgba`` (4,) for all or
+    (n, 4) one per line. Lines are batched by the power of two above their length and padded
+    to the batch's longest by repeating their last point (a segment of length 0 draws
+    nothing), so a map is a few numpy passes."""
     arrs = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in lines]
-    buckets: dict[int, list[NDArrayF64]] = {}
-    for a in arrs:
-        buckets.setdefault(max(len(a) - 1, 1).bit_length(), []).append(a)
+    colors = np.broadcast_to(np.asarray(rgba, dtype=np.float64), (len(arrs), 4))
+    buckets: dict[int, list[int]] = {}
+    for i, a in enumerate(arrs):
+        buckets.setdefault(max(len(a) - 1, 1).bit_length(), []).append(i)
     out = []
-    for group in buckets.values():
-        n = max(len(a) for a in group)
-        batch = np.stack([np.concatenate([a, np.repeat(a[-1:], n - len(a), 0)]) for a in group])
-        out.append(line_records(batch, rgba, thickness=thickness, **kw).tobytes())
+    for idx in buckets.values():
+        n = max(len(arrs[i]) for i in idx)
+        batch = np.stack(
+            [np.concatenate([a, np.repeat(a[-1:], n - len(a), 0)]) for a in (arrs[i] for i in idx)]
+        )
+        out.append(line_records(batch, colors[idx], thickness=thickness, **kw).tobytes())
     return b"".join(out)
 
 
@@ -173,9 +177,9 @@ def _label(x: float, y: float, text: str) -> TextPrimitive:
 
 
 def boxes(t: float, request: Mapping[str, Any]) -> bytes:
-    """``/scene/boxes``: the ego box (frame ``ego``) and each agent's box at its last row with
-    its id and its history as a line (frame ``map``); an agent whose last row is older than
-    t = 0 is drawn faded."""
+    """``/scene/boxes``: the ego box (frame ``ego``) and its history, each agent's box at its
+    last row with its id (frame ``map``), and every agent's history as lines (one entity,
+    ``agents/history``); an agent whose last row is older than t = 0 is drawn faded."""
     ego = request["ego"]
     hist = np.asarray(ego["states"], dtype=np.float64)
     entities = [
@@ -188,6 +192,7 @@ def boxes(t: float, request: Mapping[str, Any]) -> bytes:
         ),
         _entity(t, MAP_FRAME, "ego/history", _lines([hist[:, 1:3]], EGO_RGBA, 0.1, z=Z_PRED)),
     ]
+    histories, history_rgba = [], []
     for a in request.get("agents", []):
         rows = np.asarray(a["states"], dtype=np.float64)
         kind = a.get("type", "unknown")
@@ -195,13 +200,14 @@ def boxes(t: float, request: Mapping[str, Any]) -> bytes:
         if rows[-1, 0] < -1e-6:
             rgba[3] *= 0.35
         x, y, yaw = (float(v) for v in rows[-1, 1:4])
-        history = _lines([rows[:, 1:3]], rgba, 0.08, z=Z_PRED) if len(rows) > 1 else b""
+        if len(rows) > 1:
+            histories.append(rows[:, 1:3])
+            history_rgba.append(rgba)
         entities.append(
             _entity(
                 t,
                 MAP_FRAME,
                 f"agent/{a['id']}",
-                history,
                 cubes=[_cube(x, y, yaw, a["length"], a["width"], rgba)],
                 texts=[_label(x, y, str(a["id"]))],
                 metadata=_meta(
@@ -212,6 +218,9 @@ def boxes(t: float, request: Mapping[str, Any]) -> bytes:
                 ),
             )
         )
+    if histories:  # every agent's history in one entity: one numpy pass
+        lines = _lines(histories, np.array(history_rgba), 0.08, z=Z_PRED)
+        entities.append(_entity(t, MAP_FRAME, "agents/history", lines))
     return scene_update(_deletions(t), entities)
 
 
@@ -265,17 +274,27 @@ def lights_scene(t: float, request: Mapping[str, Any]) -> bytes:
 # ---------------------------------------------------------------------------------------------
 # the answer
 # ---------------------------------------------------------------------------------------------
-_SAMPLE_ARRAYS = {"points": np.float64, "point_risk": np.float64, "cost": np.float64, "valid": bool}
+_SAMPLE_ARRAYS = {
+    "points": np.float64,
+    "point_risk": np.float64,
+    "cost": np.float64,
+    "risk": np.float64,
+    "valid": bool,
+    "route_index": np.int64,
+}
 _PREDICTION_ARRAYS = ("mean", "sigma", "rho", "probs")
 
 
-def with_arrays(response: Mapping[str, Any]) -> dict[str, Any]:
+def with_arrays(response: Mapping[str, Any], samples: Any = None) -> dict[str, Any]:
     """A shallow copy of an answer whose bulky lists (``samples.points``, ``point_risk``,
-    ``cost``, ``valid``; ``predictions``' arrays) are numpy arrays, converted once for all the
-    builders of a cycle."""
+    ``cost``, ``valid``, ``risk``, ``route_index``; ``predictions``' arrays) are numpy arrays,
+    converted once for all the builders of a cycle. ``samples`` (a parsed
+    :class:`clients.results.Samples`), where given, supplies the sample arrays already parsed."""
     doc = dict(response)
     s = doc.get("samples")
-    if isinstance(s, Mapping):
+    if samples is not None and isinstance(s, Mapping):
+        doc["samples"] = {**s, **{k: getattr(samples, k) for k in _SAMPLE_ARRAYS}}
+    elif isinstance(s, Mapping):
         doc["samples"] = {
             k: np.asarray(v, dtype=_SAMPLE_ARRAYS[k]) if k in _SAMPLE_ARRAYS else v
             for k, v in s.items()
@@ -407,21 +426,30 @@ def samples_scene(t: float, request: Mapping[str, Any], response: Mapping[str, A
             line_records(pts[~valid], rgba[~valid], thickness=0.03, z=Z_SAMPLES),
         ]
     )
-    order = np.concatenate([np.flatnonzero(valid), np.flatnonzero(~valid)])
-    risk, route = s["risk"], s["route_index"]
+    order = np.concatenate([np.flatnonzero(valid), np.flatnonzero(~valid)]).tolist()
+    risk = np.asarray(s["risk"], dtype=np.float64)
+    route = np.asarray(s["route_index"]).tolist()
+    sec, nsec = divmod(log_time_ns(t), 1_000_000_000)
+    cost_s = [f"{c:.6g}" for c in cost[order].tolist()]
+    risk_s = [f"{r:.6g}" for r in risk[order].tolist()]
+    valid_s = [str(v) for v in valid[order].tolist()]
     entities = [
-        _entity(
-            t,
+        entity_header(
+            sec,
+            nsec,
             frame,
             f"sample/{i}",
-            recs[k].tobytes(),
-            metadata=_meta(
-                index=i, cost=f"{cost[i]:.6g}", risk=f"{risk[i]:.6g}", valid=bool(valid[i]),
-                route=route[i],
+            (
+                ("index", str(i)),
+                ("cost", cost_s[k]),
+                ("risk", risk_s[k]),
+                ("valid", valid_s[k]),
+                ("route", str(route[i])),
             ),
         )
-        for k, i in enumerate(order.tolist())
-    ]  # fmt: skip
+        + recs[k].tobytes()
+        for k, i in enumerate(order)
+    ]
     return scene_update(_deletions(t), entities)
 
 

@@ -291,7 +291,7 @@ def replay(
             recorder.cycle(
                 float(scene.timestamps[k]),
                 request,
-                None if result is None else result.document,
+                result,
                 latency_ms=rec.get("latency_ms"),
                 error=None if result is not None else failed,
             )

@@ -20,6 +20,7 @@ pytest.importorskip("mcap")
 
 from foxglove.messages import (
     Color,
+    KeyValuePair,
     LinePrimitive,
     LinePrimitiveLineType,
     Point3,
@@ -27,6 +28,7 @@ from foxglove.messages import (
     Quaternion,
     SceneEntity,
     SceneUpdate,
+    Timestamp,
     Vector3,
 )
 from mcap.reader import make_reader
@@ -39,7 +41,7 @@ from clients.recording import (
     recorded_response,
     with_record_options,
 )
-from clients.recording_proto import LINE_LOOP, line_records, scene_update
+from clients.recording_proto import LINE_LOOP, entity_header, line_records, scene_update
 from clients.recording_read import Decoders, draw_cycle, read_recording
 from riskmap.planner import plan_request
 from riskmap.synthetic import LANE_WIDTH, straight_road
@@ -153,7 +155,10 @@ def _check_cycle(m: dict[str, Any], request: dict[str, Any], response: Any) -> N
     assert math.remainder(_yaw(tf.rotation) - ego[3], 2 * math.pi) == pytest.approx(0, abs=1e-9)
     # boxes: the ego and every agent at its last row
     ents = {e.id: e for e in m["/scene/boxes"].entities}
-    assert set(ents) == {"ego", "ego/history"} | {f"agent/{a['id']}" for a in request["agents"]}
+    agent_ids = {f"agent/{a['id']}" for a in request["agents"]}
+    if any(len(a["states"]) > 1 for a in request["agents"]):
+        agent_ids.add("agents/history")
+    assert set(ents) == {"ego", "ego/history"} | agent_ids
     assert ents["ego"].frame_id == "ego" and ents["ego"].cubes[0].size.x == request["ego"]["length"]
     for a in request["agents"]:
         cube = ents[f"agent/{a['id']}"].cubes[0]
@@ -265,7 +270,8 @@ def test_an_ego_frame_answer_is_drawn_in_the_ego_frame(tmp_path: Path) -> None:
 
 
 def test_line_records_equal_the_sdk_encoding() -> None:
-    """The vectorised encoder's bytes decode to the message the SDK builds point by point."""
+    """The vectorised encoder's bytes (and the hand-written entity header) decode to the
+    message the SDK builds point by point."""
     rng = np.random.default_rng(3)
     xy = rng.normal(scale=3000.0, size=(4, 7, 2))
     rgba = rng.uniform(size=(4, 4))
@@ -274,7 +280,9 @@ def test_line_records_equal_the_sdk_encoding() -> None:
     recs = line_records(
         xy, rgba, thickness=width, line_type=LINE_LOOP, z=0.3, point_rgba=point_rgba
     )
-    mine = scene_update(b"", [SceneEntity(frame_id="map", id="e").encode() + recs.tobytes()])
+    meta = (("cost", "1.25"), ("valid", "True"))
+    head = entity_header(1, 500_000_000, "map", "sample/7", meta)
+    mine = scene_update(b"", [head + recs.tobytes()])
 
     def color(c: np.ndarray) -> Color:
         return Color(r=c[0], g=c[1], b=c[2], a=c[3])
@@ -290,7 +298,14 @@ def test_line_records_equal_the_sdk_encoding() -> None:
         )
         for i in range(4)
     ]
-    sdk = SceneUpdate(entities=[SceneEntity(frame_id="map", id="e", lines=lines)]).encode()
+    entity = SceneEntity(
+        timestamp=Timestamp(sec=1, nsec=500_000_000),
+        frame_id="map",
+        id="sample/7",
+        metadata=[KeyValuePair(key=k, value=v) for k, v in meta],
+        lines=lines,
+    )
+    sdk = SceneUpdate(entities=[entity]).encode()
     schema = SceneUpdate.get_schema()
     dec = Decoders()
     a = dec.decode(schema.name, schema.data, "protobuf", mine)
