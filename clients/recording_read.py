@@ -172,10 +172,10 @@ def _draw_grid(fig: Any, ax: Any, grid: Any) -> None:
     ox, oy, cs = grid.pose.position.x, grid.pose.position.y, grid.cell_size.x
     extent = (ox, ox + cols * cs, oy, oy + vals.shape[0] * cs)
     im = ax.imshow(vals[..., 1], origin="lower", extent=extent, cmap="inferno", alpha=0.9)
-    fig.colorbar(im, ax=ax, label="log10 risk", shrink=0.7, location="bottom", pad=0.12)
+    fig.colorbar(im, ax=ax, label="log10 risk", shrink=0.8, location="right")
 
 
-def draw_cycle(rec: Recording, k: int, path: str | Path, *, radius: float = 45.0) -> Path:
+def draw_cycle(rec: Recording, k: int, path: str | Path, *, radius: float = 30.0) -> Path:
     """Draw cycle ``k`` of a decoded recording to the PNG ``path`` and return the path.
 
     Two panels in the ego frame of the cycle (from its ``/tf``): the scene (map, stop lines,
@@ -189,7 +189,7 @@ def draw_cycle(rec: Recording, k: int, path: str | Path, *, radius: float = 45.0
     tf = msgs["/tf"]
     ego_in_map = SE2(tf.translation.x, tf.translation.y, _yaw(tf.rotation))
     frames = {"map": ego_in_map.inverse(), "ego": SE2(0.0, 0.0, 0.0)}
-    fig = Figure(figsize=(15, 6.5), dpi=100)
+    fig = Figure(figsize=(15, 5.2), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
     panels = (
         ("scene, predictions, samples by cost", False, ("/scene/predictions", "/plan/samples")),
@@ -223,7 +223,7 @@ def draw_cycle(rec: Recording, k: int, path: str | Path, *, radius: float = 45.0
     )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, bbox_inches="tight")
+    fig.savefig(path)
     return path
 
 
