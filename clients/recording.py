@@ -148,7 +148,7 @@ class Recorder:
         allow_overwrite: replace an existing file.
         metadata: written to the file as the metadata record ``riskmap`` (scene, service, ...).
         compression: the file's chunk compression, ``lz4`` (default: on the AV2 replay it cost
-            ~11 ms less per cycle than zstd, for files ~1.3x larger) or ``zstd``.
+            ~11 ms less per cycle than zstd, for files 1.3-1.6x larger) or ``zstd``.
 
     Raises:
         ValueError: neither a file nor the live view was asked for.
