@@ -308,81 +308,89 @@ def sample_lattice(
     offsets = np.linspace(-cfg.lateral_range, cfg.lateral_range, n_d)
     t = T_GRID
 
-    parts: dict[str, list[NDArrayF64]] = {
-        k: [] for k in Lattice.__dataclass_fields__ if k != "grid"
-    }
+    # the longitudinal profiles' time powers are the same on every line
+    powers = np.arange(5)
+    t_eval = np.minimum(t[None, :], t_end[:, None])  # (n_long, 31)
+    tp = t_eval[..., None] ** powers  # (n_long, 31, 5)
+    held = t[None, :] > t_end[:, None]  # stopping profiles hold their end state after t_end
+    # per line: the Frenet profiles and the reference state along s (R, [n_d,] n_long, 31);
+    # everything after is elementwise and runs over all lines at once
+    R, m = len(ctx.routes), len(t)
+    lat_prof = np.empty((3, R, n_d, n_long, m))  # d, d_dot, d_ddot
+    lon_prof = np.empty((3, R, n_long, m))  # s, s_dot, s_ddot
+    ref_state = np.empty((4, R, n_long, m))  # x_r, y_r, heading, curvature
+    offs_all = np.empty((R, n_d))
     for r, ref in enumerate(ctx.routes):
         s0, sd0, sdd0, d0, dd0, ddd0 = frenet_start(ref, v0, a0, ctx.ego_yaw_rate)
         offs = offsets.copy()
         if abs(d0) <= cfg.lateral_range:  # keeping the current offset is always a sample
             offs[np.argmin(np.abs(offs - d0))] = d0
-        d, d_d, d_dd = lateral_profiles(d0, dd0, ddd0, offs, t_end)  # (n_d, n_long, 31)
+        offs_all[r] = offs
+        lat_prof[:, r] = lateral_profiles(d0, dd0, ddd0, offs, t_end)  # (n_d, n_long, 31)
         lon = quartic_coefficients(s0, sd0, sdd0, v_end, t_end)
-        # stopping profiles hold their end state after t_end
-        t_eval = np.minimum(t[None, :], t_end[:, None])  # (n_long, 31)
-        powers = np.arange(5)
-        tp = t_eval[..., None] ** powers  # (n_long, 31, 5)
         s = np.einsum("lmk,lk->lm", tp, lon)
         s_d = np.einsum("lmk,lk->lm", tp[..., :4], lon[:, 1:] * powers[1:])
         s_dd = np.einsum("lmk,lk->lm", tp[..., :3], lon[:, 2:] * powers[2:] * (powers[2:] - 1))
-        held = t[None, :] > t_end[:, None]
-        s_d = np.where(held, 0.0, s_d)
-        s_dd = np.where(held, 0.0, s_dd)
-        # all pairs (lateral i, longitudinal j): (n_d, n_long, 31), flattened to (n_d * n_long, 31);
+        lon_prof[:, r] = s, np.where(held, 0.0, s_d), np.where(held, 0.0, s_dd)
         # the reference line is read once per longitudinal profile (s does not depend on i)
-        m = len(t)
-        x_r, y_r, th, kr = ref.interpolate(s)  # (n_long, 31)
-        xy, yaw, v, a, curv = (
-            x.reshape(n_d * n_long, m, *x.shape[3:])
-            for x in _cartesian(x_r, y_r, th, kr, s_d, s_dd, d, d_d, d_dd, 0.0)
+        ref_state[:, r] = ref.interpolate(s)  # (n_long, 31)
+    # all pairs (line r, lateral i, longitudinal j): (R, n_d, n_long, 31), flattened to
+    # (R * n_d * n_long, 31) in the documented sample order
+    count = R * n_d * n_long
+    x_r, y_r, th, kr = (x[:, None] for x in ref_state)
+    xy, yaw, v, a, curv = (
+        x.reshape(count, m, *x.shape[4:])
+        for x in _cartesian(
+            x_r, y_r, th, kr, lon_prof[1][:, None], lon_prof[2][:, None], *lat_prof, 0.0
         )
-        dd = d.reshape(-1, m)
-        ss = np.broadcast_to(s, (n_d, n_long, m)).reshape(-1, m)
-        ss_d = np.broadcast_to(s_d, (n_d, n_long, m)).reshape(-1, m)
-        th_all = np.broadcast_to(th, (n_d, n_long, m)).reshape(-1, m)
-        jerk = np.empty_like(a)
-        jerk[:, 1:] = np.diff(a, axis=1) / DT
-        jerk[:, 0] = jerk[:, 1]
-        moving = v[:, 1:] > 1.0
-        # the largest relative excess over the kinematic limits (<= 0: within all of them)
-        excess = (
-            np.max(
-                np.stack(
-                    (
-                        np.where(moving, np.abs(curv[:, 1:]) / max_curv, 0.0),
-                        a[:, 1:] / cfg.max_accel,
-                        a[:, 1:] / cfg.min_accel,
-                        v[:, 1:] ** 2 * np.abs(curv[:, 1:]) / max_lat,
-                    ),
-                    axis=-1,
+    )
+    shape = (R, n_d, n_long, m)
+    dd = lat_prof[0].reshape(-1, m)
+    ss = np.broadcast_to(lon_prof[0][:, None], shape).reshape(-1, m)
+    ss_d = np.broadcast_to(lon_prof[1][:, None], shape).reshape(-1, m)
+    th_all = np.broadcast_to(th, shape).reshape(-1, m)
+    jerk = np.empty_like(a)
+    jerk[:, 1:] = np.diff(a, axis=1) / DT
+    jerk[:, 0] = jerk[:, 1]
+    moving = v[:, 1:] > 1.0
+    # the largest relative excess over the kinematic limits (<= 0: within all of them)
+    excess = (
+        np.max(
+            np.stack(
+                (
+                    np.where(moving, np.abs(curv[:, 1:]) / max_curv, 0.0),
+                    a[:, 1:] / cfg.max_accel,
+                    a[:, 1:] / cfg.min_accel,
+                    v[:, 1:] ** 2 * np.abs(curv[:, 1:]) / max_lat,
                 ),
-                axis=(1, 2),
-            )
-            - 1.0
+                axis=-1,
+            ),
+            axis=(1, 2),
         )
-        direction_ok = np.all(ss_d[:, 1:] >= -0.2, axis=1) & np.all(
-            (v[:, 1:] < 0.01)
-            | (np.abs(wrap_angle(yaw[:, 1:] - th_all[:, 1:])) <= cfg.max_heading_dev),
-            axis=1,
-        )
-        excess = np.where(direction_ok, excess, np.inf)  # reversing / crabbing: never
-        feasible = excess <= 0.0
-        count = n_d * n_long
-        parts["xy"].append(xy)
-        parts["yaw"].append(yaw)
-        parts["v"].append(v)
-        parts["a"].append(a)
-        parts["curvature"].append(curv)
-        parts["jerk"].append(jerk)
-        parts["s"].append(ss)
-        parts["d"].append(dd)
-        parts["route_index"].append(np.full(count, r, dtype=np.int64))
-        parts["d_end"].append(np.repeat(offs, n_long))
-        parts["v_end"].append(np.tile(v_end, n_d))
-        parts["stop_time"].append(np.tile(stop_time, n_d))
-        parts["feasible"].append(feasible)
-        parts["excess"].append(excess)
-    return Lattice(**{k: np.concatenate(v, axis=0) for k, v in parts.items()}, grid=(n_d, n_long))
+        - 1.0
+    )
+    direction_ok = np.all(ss_d[:, 1:] >= -0.2, axis=1) & np.all(
+        (v[:, 1:] < 0.01) | (np.abs(wrap_angle(yaw[:, 1:] - th_all[:, 1:])) <= cfg.max_heading_dev),
+        axis=1,
+    )
+    excess = np.where(direction_ok, excess, np.inf)  # reversing / crabbing: never
+    return Lattice(
+        xy=xy,
+        yaw=yaw,
+        v=v,
+        a=a,
+        curvature=curv,
+        jerk=jerk,
+        s=ss,
+        d=dd,
+        route_index=np.repeat(np.arange(R, dtype=np.int64), n_d * n_long),
+        d_end=np.repeat(offs_all.reshape(-1), n_long),
+        v_end=np.tile(v_end, R * n_d),
+        stop_time=np.tile(stop_time, R * n_d),
+        feasible=excess <= 0.0,
+        excess=excess,
+        grid=(n_d, n_long),
+    )
 
 
 def trajectory_lattice(ctx: DrivingContext, future: NDArrayF64) -> Lattice:

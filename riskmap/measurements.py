@@ -23,10 +23,11 @@ For S lattice samples and T = 30 steps:
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
+from riskmap import _kernels
 from riskmap.context import DrivingContext
 from riskmap.contract import DT, TRAJECTORY_STEPS
 from riskmap.geometry.footprint import CircleFootprint
@@ -80,6 +81,15 @@ class Measurements:
     # measurements rebuilt from stored training arrays)
     too_close: NDArrayBool | None = None
 
+    def take(self, rows: NDArrayInt) -> Measurements:
+        """The measurements of samples ``rows`` (R,) only (every per-sample array indexed)."""
+        return Measurements(
+            **{
+                f.name: None if (v := getattr(self, f.name)) is None else v[rows]
+                for f in fields(self)
+            }
+        )
+
 
 # --------------------------------------------------------------------------------------------
 def reference_distance(ctx: DrivingContext, lat: Lattice) -> NDArrayF64:
@@ -93,6 +103,17 @@ def reference_distance(ctx: DrivingContext, lat: Lattice) -> NDArrayF64:
     xy = lat.xy[:, 1:]
     best = np.abs(lat.d[:, 1:])
     if len(ctx.routes) == 1:
+        return best
+    ext = _kernels.compiled()
+    if ext is not None:
+        route = np.ascontiguousarray(lat.route_index, np.int64)
+        xy_all, s_all = np.ascontiguousarray(lat.xy), np.ascontiguousarray(lat.s)
+        for q, ref in enumerate(ctx.routes):
+            ext.reference_distance_line(
+                np.ascontiguousarray(ref.xy), np.ascontiguousarray(ref.heading),
+                np.ascontiguousarray(ref.curvature), route, xy_all, s_all, best, ref.spacing,
+                ref.origin_frenet[0], q, 2,
+            )  # fmt: skip
         return best
     travelled = lat.s[:, 1:] - lat.s[:, :1]
     for q, ref in enumerate(ctx.routes):
@@ -127,6 +148,15 @@ def obstacle_distance(
     cx32, cy32 = centre[:, 0].astype(np.float32), centre[:, 1].astype(np.float32)
     rows = np.arange(S) if skip is None else np.flatnonzero(~skip)
     flat = out.reshape(-1)
+    ext = _kernels.compiled()
+    if ext is not None:
+        ext.obstacle_distance_rows(
+            rows.astype(np.int64), px.reshape(-1), py.reshape(-1), np.ascontiguousarray(xy),
+            np.ascontiguousarray(yaw), reach, circle_reach, np.ascontiguousarray(centre),
+            np.ascontiguousarray(polys, dtype=np.float64), fp.offsets, flat, T, fp.radius,
+            D_SDF_MAX,
+        )  # fmt: skip
+        return out
     for block in row_blocks(len(rows), T * n_obs):  # the gate's (rows, T, O) arrays stay bounded
         rb = rows[block]
         dx = px[rb][..., None] - cx32  # (b, T, O)
@@ -419,7 +449,11 @@ def row_blocks(rows: int, per_row: int, budget: int | None = None) -> list[slice
 
 
 def collision_probability(
-    ctx: DrivingContext, pred: Prediction, lat: Lattice, skip: NDArrayBool | None = None
+    ctx: DrivingContext,
+    pred: Prediction,
+    lat: Lattice,
+    skip: NDArrayBool | None = None,
+    box: NDArrayBool | None = None,
 ) -> NDArrayF64:
     """P_col (S, T): probability that the ego box overlaps any agent box at t = 0.1 ... 3.0.
 
@@ -430,72 +464,175 @@ def collision_probability(
     deviations outside the octagon's bounding box along either ego axis (its mass there is
     below 5e-4). Agents combine as independent: 1 - prod(1 - P_agent). Samples marked in
     ``skip`` (S,) bool (the infeasible ones, which the planner excludes anyway) are not
-    evaluated and get 0. The gate runs over blocks of samples and the integration over blocks
-    of triples (``BLOCK_ELEMENTS``, ``PAIR_BLOCK``), so memory stays bounded (~100 MB) even for
-    2500 samples among 128 agents.
+    evaluated and get 0; ``box`` (S,) bool, the samples whose bounding box pre-gates the
+    agents (default: the evaluated ones; a superset gives the same values). The gate runs over
+    blocks of samples and the integration over blocks of triples (``BLOCK_ELEMENTS``,
+    ``PAIR_BLOCK``), so memory stays bounded (~100 MB) even for 2500 samples among 128 agents.
+    Runs the compiled kernel where :mod:`riskmap._kernels` has one (the same values), the numpy
+    code otherwise.
     """
-    xy, yaw = lat.xy[:, 1:], lat.yaw[:, 1:]
-    S, T = yaw.shape
-    N = pred.num_agents
-    if N == 0:
-        return np.zeros((S, T))
+    S, T = lat.yaw.shape[0], lat.yaw.shape[1] - 1
     live = np.ones(S, dtype=bool) if skip is None else ~skip
-    if not np.any(live):
+    setup = CollisionSetup.build(ctx, pred, lat, live if box is None else box)
+    if setup is None:
         return np.zeros((S, T))
-    ego_half = (float(ctx.ego_size[0]) / 2, float(ctx.ego_size[1]) / 2)
-    agent_half = ctx.agent_sizes / 2  # (N, 2)
-    reach_geom = np.hypot(*ego_half) + np.hypot(agent_half[:, 0], agent_half[:, 1])  # (N,)
-    # mixture-level bounding circle per (agent, step)
-    centre = np.einsum("nm,nmtk->ntk", pred.probs, pred.mu)  # (N, T, 2)
-    spread = np.linalg.norm(pred.mu - centre[:, None], axis=-1) + GATE_SIGMAS * pred.sigma.max(-1)
-    gate = reach_geom[:, None] + spread.max(axis=1)  # (N, T)
-    # coarse test against the bounding box of all samples at each step
-    lo, hi = xy[live].min(axis=0), xy[live].max(axis=0)  # (T, 2)
-    near_box = np.all(
-        (centre > lo[None] - gate[..., None]) & (centre < hi[None] + gate[..., None]), axis=-1
-    )  # (N, T)
-    n_i, t_i = np.nonzero(near_box)
-    if len(n_i) == 0:
-        return np.zeros((S, T))
-    M = pred.num_modes
-    # per (agent, mode, step), one row each: mean, covariance entries, heading cos / sin, half
-    # extents, mode probability (so that one gather fetches them all)
-    sig = pred.sigma
-    heading = pred.headings(ctx_agent_yaw(ctx))
-    shape = (N, M, T)
-    mode_rows = np.stack(
-        (
-            pred.mu[..., 0],
-            pred.mu[..., 1],
-            sig[..., 0] ** 2,
-            sig[..., 1] ** 2,
-            pred.rho * sig[..., 0] * sig[..., 1],
-            np.cos(heading),
-            np.sin(heading),
-            np.broadcast_to(agent_half[:, None, None, 0], shape),
-            np.broadcast_to(agent_half[:, None, None, 1], shape),
-            np.broadcast_to(pred.probs[..., None], shape),
-        ),
-    ).reshape(-1, N * M * T)
-    # per (sample, step): position and heading cos / sin
-    point_rows = np.stack((xy[..., 0], xy[..., 1], np.cos(yaw), np.sin(yaw))).reshape(4, S * T)
-    mode_ok = pred.probs > 1e-4  # (N, M)
-    rows = np.flatnonzero(live)
-    c = centre[n_i, t_i].astype(np.float32)  # (K, 2)
-    gate2 = (gate[n_i, t_i] ** 2)[None].astype(np.float32)
-    log_free = np.zeros(S * T)  # sum over agents of log(1 - P_agent), per (sample, step)
-    for block in row_blocks(len(rows), len(n_i)):
-        rb = rows[block]
-        gx = xy[rb][:, t_i, 0].astype(np.float32) - c[:, 0]  # (block, K)
-        gy = xy[rb][:, t_i, 1].astype(np.float32) - c[:, 1]
-        s_c, k_c = np.nonzero(gx * gx + gy * gy < gate2)
-        s_c, n_c, t_c = rb[s_c], n_i[k_c], t_i[k_c]
-        for part in row_blocks(len(s_c), M, PAIR_BLOCK * M):
-            _add_log_free(
-                log_free, s_c[part], n_c[part], t_c[part], mode_rows, point_rows, mode_ok,
-                ego_half, T,
+    return -np.expm1(setup.log_free(np.flatnonzero(live)).reshape(S, T))
+
+
+@dataclass
+class CollisionSetup:
+    """What :func:`collision_probability` prepares once per lattice and prediction: the
+    (agent, step) pairs near the samples and the packed rows the integration reads, so that
+    samples can be evaluated a few at a time (:meth:`log_free`) with the values of one call.
+
+    Attributes:
+        n_i, t_i: (K,) the (agent, step) pairs within reach of the box of the samples;
+        c: (K, 2) float32 their mixture centres, m; gate2: (K,) float32 squared gate radii.
+        mode_rows: (10, N * M * T) per (agent, mode, step): mean x, y, covariance xx, yy, xy,
+            heading cos, sin, half extents, mode probability (ego frame at t = 0, m, rad).
+        point_rows: (4, S * T) per sample point: x, y, heading cos, sin.
+        px, py: (S * T,) float32 sample positions (the gate's precision).
+        mode_ok: (N, M) the modes worth integrating; ego_half: (half length, half width), m.
+    """
+
+    S: int
+    T: int
+    xy: NDArrayF64
+    n_i: NDArrayInt
+    t_i: NDArrayInt
+    c: NDArrayF32
+    gate2: NDArrayF32
+    mode_rows: NDArrayF64
+    point_rows: NDArrayF64
+    px: NDArrayF32
+    py: NDArrayF32
+    mode_ok: NDArrayBool
+    ego_half: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        # the compiled kernel's arguments, contiguous and typed once per setup
+        self._c_args = (
+            np.ascontiguousarray(self.n_i, dtype=np.int64),
+            np.ascontiguousarray(self.t_i, dtype=np.int64),
+            np.ascontiguousarray(self.c[:, 0]),
+            np.ascontiguousarray(self.c[:, 1]),
+            np.ascontiguousarray(self.gate2),
+            self.mode_rows,
+            np.ascontiguousarray(self.point_rows),
+            np.ascontiguousarray(self.mode_ok, dtype=np.uint8),
+            _owen_t_cells(),
+        )
+
+    @classmethod
+    def build(
+        cls, ctx: DrivingContext, pred: Prediction, lat: Lattice, box: NDArrayBool
+    ) -> CollisionSetup | None:
+        """The setup for ``lat``'s points t = 0.1 ... 3.0; None when no agent comes within
+        reach of the bounding box of the samples in ``box`` (S,) bool (P_col is 0 there)."""
+        xy, yaw = lat.xy[:, 1:], lat.yaw[:, 1:]
+        S, T = yaw.shape
+        N = pred.num_agents
+        if N == 0 or not np.any(box):
+            return None
+        ego_half = (float(ctx.ego_size[0]) / 2, float(ctx.ego_size[1]) / 2)
+        agent_half = ctx.agent_sizes / 2  # (N, 2)
+        reach_geom = np.hypot(*ego_half) + np.hypot(agent_half[:, 0], agent_half[:, 1])  # (N,)
+        # mixture-level bounding circle per (agent, step)
+        centre = np.einsum("nm,nmtk->ntk", pred.probs, pred.mu)  # (N, T, 2)
+        spread = np.linalg.norm(pred.mu - centre[:, None], axis=-1) + GATE_SIGMAS * pred.sigma.max(
+            -1
+        )
+        gate = reach_geom[:, None] + spread.max(axis=1)  # (N, T)
+        # coarse test against the bounding box of all samples at each step
+        lo, hi = xy[box].min(axis=0), xy[box].max(axis=0)  # (T, 2)
+        near_box = np.all(
+            (centre > lo[None] - gate[..., None]) & (centre < hi[None] + gate[..., None]), axis=-1
+        )  # (N, T)
+        n_i, t_i = np.nonzero(near_box)
+        if len(n_i) == 0:
+            return None
+        M = pred.num_modes
+        # per (agent, mode, step), one row each: mean, covariance entries, heading cos / sin,
+        # half extents, mode probability (so that one gather fetches them all)
+        sig = pred.sigma
+        heading = pred.headings(ctx_agent_yaw(ctx))
+        shape = (N, M, T)
+        mode_rows = np.stack(
+            (
+                pred.mu[..., 0],
+                pred.mu[..., 1],
+                sig[..., 0] ** 2,
+                sig[..., 1] ** 2,
+                pred.rho * sig[..., 0] * sig[..., 1],
+                np.cos(heading),
+                np.sin(heading),
+                np.broadcast_to(agent_half[:, None, None, 0], shape),
+                np.broadcast_to(agent_half[:, None, None, 1], shape),
+                np.broadcast_to(pred.probs[..., None], shape),
+            ),
+        ).reshape(-1, N * M * T)
+        # per (sample, step): position and heading cos / sin
+        point_rows = np.stack((xy[..., 0], xy[..., 1], np.cos(yaw), np.sin(yaw))).reshape(4, S * T)
+        return cls(
+            S=S,
+            T=T,
+            xy=xy,
+            n_i=n_i,
+            t_i=t_i,
+            c=centre[n_i, t_i].astype(np.float32),
+            gate2=(gate[n_i, t_i] ** 2).astype(np.float32),
+            mode_rows=np.ascontiguousarray(mode_rows, dtype=np.float64),
+            point_rows=point_rows,
+            px=np.ascontiguousarray(xy[..., 0], dtype=np.float32).reshape(-1),
+            py=np.ascontiguousarray(xy[..., 1], dtype=np.float32).reshape(-1),
+            mode_ok=pred.probs > 1e-4,
+            ego_half=ego_half,
+        )
+
+    def log_free(self, rows: NDArrayInt) -> NDArrayF64:
+        """Sum over agents of log(1 - P_agent) (S * T,) at the points of samples ``rows`` (R,)
+        (0 elsewhere); a sample's values do not depend on which other rows are evaluated."""
+        out = np.zeros(self.S * self.T)
+        rows = np.unique(np.asarray(rows, dtype=np.int64))  # sorted, each sample once
+        if len(rows) == 0:
+            return out
+        ext = _kernels.compiled()
+        if ext is not None:
+            ext.collision_log_free(
+                rows, self.px, self.py, *self._c_args, out, self.ego_half[0], self.ego_half[1],
+                self.T, self.mode_ok.shape[1], _kernels.simd(),
             )  # fmt: skip
-    return -np.expm1(log_free.reshape(S, T))
+            return out
+        xy, T, M = self.xy, self.T, self.mode_ok.shape[1]
+        n_i, t_i, c, gate2 = self.n_i, self.t_i, self.c, self.gate2[None]
+        for block in row_blocks(len(rows), len(n_i)):
+            rb = rows[block]
+            gx = xy[rb][:, t_i, 0].astype(np.float32) - c[:, 0]  # (block, K)
+            gy = xy[rb][:, t_i, 1].astype(np.float32) - c[:, 1]
+            s_c, k_c = np.nonzero(gx * gx + gy * gy < gate2)
+            s_c, n_c, t_c = rb[s_c], n_i[k_c], t_i[k_c]
+            # blocks of triples end where a sample ends, so that every point's agents are summed
+            # in one block (the sum does not depend on which other samples are evaluated)
+            for part in sample_aligned(s_c, row_blocks(len(s_c), M, PAIR_BLOCK * M)):
+                _add_log_free(
+                    out, s_c[part], n_c[part], t_c[part], self.mode_rows, self.point_rows,
+                    self.mode_ok, self.ego_half, T,
+                )  # fmt: skip
+        return out
+
+
+def sample_aligned(s_c: NDArrayInt, blocks: list[slice]) -> list[slice]:
+    """``blocks`` of the sorted sample indices ``s_c`` (C,), each end moved on to where its
+    sample's run ends (blocks that become empty are dropped)."""
+    out, start = [], 0
+    for b in blocks:
+        stop = b.stop
+        if 0 < stop < len(s_c):
+            stop = int(np.searchsorted(s_c, s_c[stop - 1], side="right"))
+        if stop > start:
+            out.append(slice(start, stop))
+            start = stop
+    return out
 
 
 def _add_log_free(
@@ -674,12 +811,18 @@ def ctx_agent_yaw(ctx: DrivingContext) -> NDArrayF64:
 
 # --------------------------------------------------------------------------------------------
 def measure(
-    ctx: DrivingContext, lat: Lattice, pred: Prediction, evaluate: NDArrayBool | None = None
+    ctx: DrivingContext,
+    lat: Lattice,
+    pred: Prediction,
+    evaluate: NDArrayBool | None = None,
+    collision: bool = True,
 ) -> Measurements:
     """All raw measurements of a lattice (points t = 0.1 ... 3.0).
 
     ``evaluate`` (S,) bool: the samples whose obstacle distance and collision probability are
-    computed (default: the feasible ones; the others read ``D_SDF_MAX`` and 0).
+    computed (default: the feasible ones; the others read ``D_SDF_MAX`` and 0). ``collision``
+    False leaves P_col at 0 everywhere (the lazy selection integrates it where it matters:
+    :func:`riskmap.planner.plan_trajectory`).
     """
     xy, yaw = lat.xy[:, 1:], lat.yaw[:, 1:]
     skip = ~(lat.feasible if evaluate is None else np.asarray(evaluate, dtype=bool))
@@ -688,7 +831,11 @@ def measure(
         d_ref=reference_distance(ctx, lat),
         d_sdf=obstacle_distance(ctx, xy, yaw, skip=skip),
         d_tl=d_tl,
-        p_col=collision_probability(ctx, pred, lat, skip=skip),
+        p_col=(
+            collision_probability(ctx, pred, lat, skip=skip)
+            if collision
+            else np.zeros(lat.yaw[:, 1:].shape)
+        ),
         accel=lat.a[:, 1:],
         yaw_rate=lat.v[:, 1:] * lat.curvature[:, 1:],
         speed=lat.v[:, 1:],

@@ -28,7 +28,7 @@ from riskmap.lattice import (
     frenet_to_cartesian,
     sample_lattice,
 )
-from riskmap.measurements import D_TL_NONE, Measurements, measure
+from riskmap.measurements import D_TL_NONE, CollisionSetup, Measurements, measure
 from riskmap.prediction import Prediction, constant_velocity
 from riskmap.types import NDArrayBool, NDArrayF64
 
@@ -247,6 +247,89 @@ def plan(
     )
 
 
+LAZY_FIRST_BATCH = 16  # samples integrated in the lazy selection's first round (then doubling)
+
+
+def plan_trajectory(
+    ctx: DrivingContext,
+    prediction: Prediction | None = None,
+    params: CostParams | None = None,
+    num_samples: int = 400,
+    lattice_config: LatticeConfig | None = None,
+) -> PlanResult:
+    """:func:`plan`'s answer (trajectory, selected_index, status, warnings), integrating P_col
+    only for the samples that can still win: for answers without per-sample values.
+
+    Exact branch and bound: the cost without its collision term is a lower bound of the cost
+    (w_col >= 0, P_col >= 0, and rounding is monotone), and P_col = 0 passes the collision
+    constraint, so the samples that pass every other hard constraint are visited by that bound
+    (lowest first, ties by index), P_col is integrated for rounds of them (``LAZY_FIRST_BATCH``
+    samples, then doubling), and the search stops once the best valid cost is below the next
+    bound: no sample left can reach it. A sample's P_col and cost do not depend on which other
+    samples are evaluated, so the choice is argmin's in :func:`plan`. Where no evaluated sample
+    is valid, or a weight w_col is negative, :func:`plan` answers (its fallbacks need every
+    sample measured). In the result only the evaluated samples (``valid``, and the rows of
+    ``measurements.p_col`` and ``costs``) carry full values; the others keep their bound and
+    P_col 0, and ``exclusions`` counts among the evaluated ones for the collision reason.
+    """
+    pred = prediction if prediction is not None else constant_velocity(ctx)
+    params = params or default_params()
+    if np.any(~(params.per_step()[2] >= 0.0)):  # no bound without a non-negative w_col
+        return plan(ctx, pred, params, num_samples, lattice_config)
+    t0 = time.perf_counter()
+    pred.check()
+    lat = sample_lattice(ctx, num_samples, lattice_config)
+    t1 = time.perf_counter()
+    m = measure(ctx, lat, pred, collision=False)
+    t2 = time.perf_counter()
+    v_target = ctx.route_speed_limits[lat.route_index][:, None]
+    costs = evaluate_cost(m, params, v_target)  # the bound: P_col = 0
+    bound = costs.cost
+    valid, _ = hard_constraints(lat, m)
+    cand = np.flatnonzero(valid & np.isfinite(bound))
+    order = cand[np.argsort(bound[cand], kind="stable")]
+    setup = CollisionSetup.build(ctx, pred, lat, lat.feasible)  # measure()'s pre-gate box
+    evaluated = np.zeros(lat.count, dtype=bool)
+    best, best_cost, pos, size = -1, np.inf, 0, LAZY_FIRST_BATCH
+    while pos < len(order) and not (best >= 0 and best_cost < bound[order[pos]]):
+        rows = np.sort(order[pos : pos + size])
+        pos, size = pos + len(rows), 2 * size
+        evaluated[rows] = True
+        if setup is not None:
+            m.p_col[rows] = -np.expm1(setup.log_free(rows).reshape(m.p_col.shape)[rows])
+        part = evaluate_cost(m.take(rows), params, v_target[rows])
+        for name in costs.__dataclass_fields__:
+            getattr(costs, name)[rows] = getattr(part, name)
+        ok = hard_constraints(lat, m)[0][rows] & np.isfinite(part.cost)
+        if np.any(ok):
+            k = int(np.argmin(np.where(ok, part.cost, np.inf)))  # lowest index among ties
+            if part.cost[k] < best_cost or (part.cost[k] == best_cost and rows[k] < best):
+                best, best_cost = int(rows[k]), float(part.cost[k])
+    if best < 0:
+        return plan(ctx, pred, params, num_samples, lattice_config)
+    valid, exclusions = hard_constraints(lat, m)
+    traj = np.column_stack(
+        (T_GRID[1:], lat.xy[best, 1:], lat.yaw[best, 1:], lat.v[best, 1:], lat.a[best, 1:])
+    )
+    t3 = time.perf_counter()
+    return PlanResult(
+        lattice=lat,
+        measurements=m,
+        costs=costs,
+        valid=valid & evaluated & np.isfinite(costs.cost),
+        selected_index=best,
+        status="ok",
+        trajectory=traj,
+        exclusions=exclusions,
+        timing_ms={
+            "lattice": (t1 - t0) * 1e3,
+            "measurements": (t2 - t1) * 1e3,
+            "cost": (t3 - t2) * 1e3,
+            "evaluated": float(evaluated.sum()),
+        },
+    )
+
+
 # --------------------------------------------------------------------------------------------
 def params_digest(params: CostParams) -> str:
     """sha256 of a cost configuration (so that clients can tell configurations apart)."""
@@ -376,6 +459,7 @@ __all__ = [
     "hard_constraints",
     "plan",
     "plan_request",
+    "plan_trajectory",
     "stopping_decel",
     "stopping_trajectory",
 ]

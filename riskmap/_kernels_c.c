@@ -1,0 +1,766 @@
+/* Compiled kernels of the planner's hot measurements (riskmap._kernels_c).
+ *
+ * The numpy code in riskmap/measurements.py is the reference: every kernel here repeats its
+ * arithmetic operation for operation, in the same precision (float64 where numpy works in
+ * float64, float32 where it casts to float32) and the same order, and this file is compiled with
+ * -ffp-contract=off (no fused multiply-adds), so the results equal numpy's bit for bit except
+ * for the last bits of log1p and of sums numpy blocks differently (<= 1e-15 relative).
+ *
+ * The AVX2 path (8 (sample point, agent mode) pairs per vector) is chosen at run time with
+ * __builtin_cpu_supports("avx2"); it uses the same operations as the scalar path (no FMA), so
+ * both paths give identical results. Inputs are read through the buffer protocol (no numpy
+ * headers at build time); riskmap/_kernels.py checks dtypes, shapes and index ranges before the
+ * call, and the kernels check the index ranges again (an out-of-range index raises ValueError).
+ * The GIL is released while a kernel runs.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#include <immintrin.h>
+#define RK_HAVE_AVX2 1
+#else
+#define RK_HAVE_AVX2 0
+#endif
+
+/* bumped whenever a kernel's arguments or results change; riskmap/_kernels.py refuses a build
+ * whose version differs from the one it expects (a stale in-place build after a pull) */
+#define KERNELS_VERSION 3
+
+/* constants of riskmap/measurements.py (checked against it by riskmap/_kernels.py) */
+#define PRUNE_Z 3.3
+#define WEDGE_H_MAX 6.0f
+#define WEDGE_SEG_Z2 25.0f
+#define WEDGE_NH 241
+#define WEDGE_NW 257
+#define NV 8     /* octagon vertices */
+#define BATCH 512 /* pairs integrated per batch (multiple of 8) */
+
+/* ------------------------------------------------------------------------------------------ */
+/* buffers                                                                                      */
+/* ------------------------------------------------------------------------------------------ */
+typedef struct {
+    Py_buffer view;
+    int held;
+} rk_buf;
+
+/* kind: 'd' float64, 'f' float32, 'q' int64, 'b' bool/uint8 */
+static int rk_get(PyObject *obj, rk_buf *b, char kind, int writable, const char *name) {
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    b->held = 0;
+    if (PyObject_GetBuffer(obj, &b->view, flags) != 0) {
+        PyErr_Format(PyExc_TypeError, "%s: a C-contiguous%s buffer is needed", name,
+                     writable ? " writable" : "");
+        return -1;
+    }
+    b->held = 1;
+    const char *f = b->view.format ? b->view.format : "B";
+    while (*f == '@' || *f == '=' || *f == '<') f++;
+    Py_ssize_t want = kind == 'd' ? 8 : kind == 'f' ? 4 : kind == 'q' ? 8 : 1;
+    int ok = b->view.itemsize == want;
+    if (kind == 'd') ok = ok && *f == 'd';
+    if (kind == 'f') ok = ok && *f == 'f';
+    if (kind == 'q') ok = ok && (*f == 'q' || *f == 'l');
+    if (kind == 'b') ok = ok && (*f == '?' || *f == 'B' || *f == 'b');
+    if (!ok) {
+        PyErr_Format(PyExc_TypeError, "%s: wrong dtype (format '%s', itemsize %zd)", name,
+                     b->view.format ? b->view.format : "?", b->view.itemsize);
+        return -1;
+    }
+    return 0;
+}
+
+static void rk_release(rk_buf *bufs, int n) {
+    for (int i = 0; i < n; i++)
+        if (bufs[i].held) PyBuffer_Release(&bufs[i].view);
+}
+
+static Py_ssize_t rk_len(const rk_buf *b) { return b->view.len / b->view.itemsize; }
+
+/* ------------------------------------------------------------------------------------------ */
+/* Gaussian mass of an octagon (measurements._polygon_mass with V = 8, and _owen_t)              */
+/* ------------------------------------------------------------------------------------------ */
+typedef struct {
+    /* whitening inputs of each pair: vertices relative to the mean (float32, as numpy casts
+     * them), 1 / l11, 1 / l22 and l21 of the covariance's Cholesky factor */
+    float rx[NV][BATCH], ry[NV][BATCH];
+    float inv11[BATCH], inv22[BATCH], l21[BATCH];
+    double weight[BATCH]; /* the mode's probability */
+    int32_t triple[BATCH]; /* which triple of the batch the pair belongs to */
+    double mass[BATCH];
+    int n;
+} pair_batch;
+
+/* T(h, t_end / h) of measurements._owen_t for one edge end: the table is float32, the bilinear
+ * weights float64 (numpy promotes float32 - intp to float64) */
+static inline double owen_one(const float *cells, float h, float t) {
+    float hi = h * (float)((WEDGE_NH - 1) / 6.0);
+    long i0 = (long)hi;
+    if (i0 > WEDGE_NH - 2) i0 = WEDGE_NH - 2;
+    double fh = (double)hi - (double)i0;
+    float w = t / (h + fabsf(t) + 1e-12f);
+    float aw = fabsf(w) * (float)(WEDGE_NW - 1);
+    long j0 = (long)aw;
+    if (j0 > WEDGE_NW - 2) j0 = WEDGE_NW - 2;
+    double fw = (double)aw - (double)j0;
+    const float *c = cells + 4 * (i0 * WEDGE_NW + j0);
+    double val = (double)c[0] + fw * (double)c[1] + fh * ((double)c[2] + fw * (double)c[3]);
+    return copysign(val, (double)w);
+}
+
+static double mass_scalar(const pair_batch *pb, int i, const float *cells) {
+    float z1[NV], z2[NV];
+    float inv11 = pb->inv11[i], inv22 = pb->inv22[i], l21 = pb->l21[i];
+    for (int v = 0; v < NV; v++) {
+        z1[v] = pb->rx[v][i] * inv11;
+        z2[v] = (pb->ry[v][i] - l21 * z1[v]) * inv22;
+    }
+    int inside = 1;
+    double sum = 0.0;
+    for (int e = 0; e < NV; e++) {
+        int b = (e + 1) % NV;
+        float cross = z1[e] * z2[b] - z2[e] * z1[b];
+        inside &= cross >= 0.0f;
+        float e1 = z1[b] - z1[e], e2 = z2[b] - z2[e];
+        float length = sqrtf(e1 * e1 + e2 * e2);
+        int real = length > 1e-6f;
+        length = length > 1e-6f ? length : 1e-6f;
+        float h = fabsf(cross) / length;
+        float t_a = (z1[e] * e1 + z2[e] * e2) / length;
+        float t_b = t_a + length;
+        float da = z1[e] * z1[e] + z2[e] * z2[e], db = z1[b] * z1[b] + z2[b] * z2[b];
+        float seg2 = (t_a <= 0.0f && t_b >= 0.0f) ? h * h : (da < db ? da : db);
+        if (!(real && seg2 < WEDGE_SEG_Z2 && h < WEDGE_H_MAX)) continue;
+        double sign = cross >= 0.0f ? 1.0 : -1.0;
+        sum += sign * (owen_one(cells, h, t_b) - owen_one(cells, h, t_a));
+    }
+    double total = (inside ? 1.0 : 0.0) - sum;
+    return total < 0.0 ? 0.0 : (total > 1.0 ? 1.0 : total);
+}
+
+#if RK_HAVE_AVX2
+/* owen_one for 8 edges: results in two float64 vectors (lanes 0-3, 4-7) */
+__attribute__((target("avx2"))) static inline void owen8(const float *cells, __m256 h, __m256 t,
+                                                         __m256d *lo, __m256d *hi_out) {
+    const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+    __m256 hi = _mm256_mul_ps(h, _mm256_set1_ps((float)((WEDGE_NH - 1) / 6.0)));
+    __m256i i0 = _mm256_cvttps_epi32(hi);
+    /* lanes that are not read (masked later) may hold anything: keep every index in range */
+    i0 = _mm256_max_epi32(_mm256_min_epi32(i0, _mm256_set1_epi32(WEDGE_NH - 2)),
+                          _mm256_setzero_si256());
+    __m256 w = _mm256_div_ps(
+        t, _mm256_add_ps(_mm256_add_ps(h, _mm256_and_ps(t, absmask)), _mm256_set1_ps(1e-12f)));
+    __m256 aw = _mm256_mul_ps(_mm256_and_ps(w, absmask), _mm256_set1_ps((float)(WEDGE_NW - 1)));
+    __m256i j0 = _mm256_cvttps_epi32(aw);
+    j0 = _mm256_max_epi32(_mm256_min_epi32(j0, _mm256_set1_epi32(WEDGE_NW - 2)),
+                          _mm256_setzero_si256());
+    __m256i idx = _mm256_slli_epi32(
+        _mm256_add_epi32(_mm256_mullo_epi32(i0, _mm256_set1_epi32(WEDGE_NW)), j0), 2);
+    __m256 c0 = _mm256_i32gather_ps(cells, idx, 4);
+    __m256 c1 = _mm256_i32gather_ps(cells + 1, idx, 4);
+    __m256 c2 = _mm256_i32gather_ps(cells + 2, idx, 4);
+    __m256 c3 = _mm256_i32gather_ps(cells + 3, idx, 4);
+    const __m256d sign64 = _mm256_set1_pd(-0.0);
+    for (int half = 0; half < 2; half++) {
+        __m128 hh = half ? _mm256_extractf128_ps(hi, 1) : _mm256_castps256_ps128(hi);
+        __m128i ii = half ? _mm256_extracti128_si256(i0, 1) : _mm256_castsi256_si128(i0);
+        __m128 aa = half ? _mm256_extractf128_ps(aw, 1) : _mm256_castps256_ps128(aw);
+        __m128i jj = half ? _mm256_extracti128_si256(j0, 1) : _mm256_castsi256_si128(j0);
+        __m128 ww = half ? _mm256_extractf128_ps(w, 1) : _mm256_castps256_ps128(w);
+        __m256d fh = _mm256_sub_pd(_mm256_cvtps_pd(hh), _mm256_cvtepi32_pd(ii));
+        __m256d fw = _mm256_sub_pd(_mm256_cvtps_pd(aa), _mm256_cvtepi32_pd(jj));
+#define RK_HALF(v) _mm256_cvtps_pd(half ? _mm256_extractf128_ps(v, 1) : _mm256_castps256_ps128(v))
+        __m256d d0 = RK_HALF(c0), d1 = RK_HALF(c1), d2 = RK_HALF(c2), d3 = RK_HALF(c3);
+#undef RK_HALF
+        __m256d val = _mm256_add_pd(
+            _mm256_add_pd(d0, _mm256_mul_pd(fw, d1)),
+            _mm256_mul_pd(fh, _mm256_add_pd(d2, _mm256_mul_pd(fw, d3))));
+        __m256d wsign = _mm256_and_pd(_mm256_cvtps_pd(ww), sign64);
+        val = _mm256_or_pd(_mm256_andnot_pd(sign64, val), wsign);
+        if (half)
+            *hi_out = val;
+        else
+            *lo = val;
+    }
+}
+
+/* mass_scalar for the 8 pairs i .. i + 7 */
+__attribute__((target("avx2"))) static void mass8_avx2(pair_batch *pb, int i,
+                                                       const float *cells) {
+    const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+    const __m256 zero = _mm256_setzero_ps();
+    const __m256 eps = _mm256_set1_ps(1e-6f);
+    __m256 z1[NV], z2[NV];
+    __m256 inv11 = _mm256_loadu_ps(pb->inv11 + i), inv22 = _mm256_loadu_ps(pb->inv22 + i);
+    __m256 l21 = _mm256_loadu_ps(pb->l21 + i);
+    for (int v = 0; v < NV; v++) {
+        z1[v] = _mm256_mul_ps(_mm256_loadu_ps(pb->rx[v] + i), inv11);
+        z2[v] = _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(pb->ry[v] + i),
+                                            _mm256_mul_ps(l21, z1[v])),
+                              inv22);
+    }
+    __m256 inside = _mm256_castsi256_ps(_mm256_set1_epi32(-1));
+    __m256d sum_lo = _mm256_setzero_pd(), sum_hi = _mm256_setzero_pd();
+    for (int e = 0; e < NV; e++) {
+        int b = (e + 1) % NV;
+        __m256 cross = _mm256_sub_ps(_mm256_mul_ps(z1[e], z2[b]), _mm256_mul_ps(z2[e], z1[b]));
+        __m256 nonneg = _mm256_cmp_ps(cross, zero, _CMP_GE_OQ);
+        inside = _mm256_and_ps(inside, nonneg);
+        __m256 e1 = _mm256_sub_ps(z1[b], z1[e]), e2 = _mm256_sub_ps(z2[b], z2[e]);
+        __m256 length =
+            _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(e1, e1), _mm256_mul_ps(e2, e2)));
+        __m256 real = _mm256_cmp_ps(length, eps, _CMP_GT_OQ);
+        length = _mm256_blendv_ps(eps, length, real);
+        __m256 h = _mm256_div_ps(_mm256_and_ps(cross, absmask), length);
+        __m256 t_a = _mm256_div_ps(
+            _mm256_add_ps(_mm256_mul_ps(z1[e], e1), _mm256_mul_ps(z2[e], e2)), length);
+        __m256 t_b = _mm256_add_ps(t_a, length);
+        __m256 da = _mm256_add_ps(_mm256_mul_ps(z1[e], z1[e]), _mm256_mul_ps(z2[e], z2[e]));
+        __m256 db = _mm256_add_ps(_mm256_mul_ps(z1[b], z1[b]), _mm256_mul_ps(z2[b], z2[b]));
+        __m256 dmin = _mm256_blendv_ps(db, da, _mm256_cmp_ps(da, db, _CMP_LT_OQ));
+        __m256 straddle = _mm256_and_ps(_mm256_cmp_ps(t_a, zero, _CMP_LE_OQ),
+                                        _mm256_cmp_ps(t_b, zero, _CMP_GE_OQ));
+        __m256 seg2 = _mm256_blendv_ps(dmin, _mm256_mul_ps(h, h), straddle);
+        __m256 near = _mm256_and_ps(
+            real, _mm256_and_ps(_mm256_cmp_ps(seg2, _mm256_set1_ps(WEDGE_SEG_Z2), _CMP_LT_OQ),
+                                _mm256_cmp_ps(h, _mm256_set1_ps(WEDGE_H_MAX), _CMP_LT_OQ)));
+        if (_mm256_movemask_ps(near) == 0) continue;
+        __m256d tb_lo, tb_hi, ta_lo, ta_hi;
+        owen8(cells, h, t_b, &tb_lo, &tb_hi);
+        owen8(cells, h, t_a, &ta_lo, &ta_hi);
+        /* sign: +1 where cross >= 0, else -1 */
+        __m256 sgn = _mm256_blendv_ps(_mm256_set1_ps(-1.0f), _mm256_set1_ps(1.0f), nonneg);
+        __m256d s_lo = _mm256_cvtps_pd(_mm256_castps256_ps128(sgn));
+        __m256d s_hi = _mm256_cvtps_pd(_mm256_extractf128_ps(sgn, 1));
+        /* where a lane is not near, its Owen's T values may be anything finite or not: mask the
+         * product, not only the sign (0 * inf = nan) */
+        __m128 nm_lo = _mm256_castps256_ps128(near), nm_hi = _mm256_extractf128_ps(near, 1);
+        __m256d m_lo = _mm256_castsi256_pd(_mm256_cvtepi32_epi64(_mm_castps_si128(nm_lo)));
+        __m256d m_hi = _mm256_castsi256_pd(_mm256_cvtepi32_epi64(_mm_castps_si128(nm_hi)));
+        __m256d b_lo = _mm256_and_pd(_mm256_mul_pd(s_lo, _mm256_sub_pd(tb_lo, ta_lo)), m_lo);
+        __m256d b_hi = _mm256_and_pd(_mm256_mul_pd(s_hi, _mm256_sub_pd(tb_hi, ta_hi)), m_hi);
+        sum_lo = _mm256_add_pd(sum_lo, b_lo);
+        sum_hi = _mm256_add_pd(sum_hi, b_hi);
+    }
+    __m128 in_lo = _mm256_castps256_ps128(inside), in_hi = _mm256_extractf128_ps(inside, 1);
+    __m256d one = _mm256_set1_pd(1.0);
+    __m256d i_lo = _mm256_and_pd(one, _mm256_castsi256_pd(
+                                          _mm256_cvtepi32_epi64(_mm_castps_si128(in_lo))));
+    __m256d i_hi = _mm256_and_pd(one, _mm256_castsi256_pd(
+                                          _mm256_cvtepi32_epi64(_mm_castps_si128(in_hi))));
+    __m256d t_lo = _mm256_sub_pd(i_lo, sum_lo), t_hi = _mm256_sub_pd(i_hi, sum_hi);
+    /* clip to [0, 1] (as np.clip: a NaN stays NaN) */
+    __m256d zd = _mm256_setzero_pd();
+    t_lo = _mm256_blendv_pd(t_lo, zd, _mm256_cmp_pd(t_lo, zd, _CMP_LT_OQ));
+    t_hi = _mm256_blendv_pd(t_hi, zd, _mm256_cmp_pd(t_hi, zd, _CMP_LT_OQ));
+    t_lo = _mm256_blendv_pd(t_lo, one, _mm256_cmp_pd(t_lo, one, _CMP_GT_OQ));
+    t_hi = _mm256_blendv_pd(t_hi, one, _mm256_cmp_pd(t_hi, one, _CMP_GT_OQ));
+    _mm256_storeu_pd(pb->mass + i, t_lo);
+    _mm256_storeu_pd(pb->mass + i + 4, t_hi);
+}
+#endif
+
+static int rk_use_avx2(void) {
+#if RK_HAVE_AVX2
+    __builtin_cpu_init();
+    return __builtin_cpu_supports("avx2");
+#else
+    return 0;
+#endif
+}
+
+static void batch_masses(pair_batch *pb, const float *cells, int simd) {
+    int n = pb->n, i = 0;
+#if RK_HAVE_AVX2
+    if (simd) {
+        /* pad the last group with copies of the last pair (finite inputs, results ignored) */
+        int padded = (n + 7) & ~7;
+        for (int k = n; k < padded; k++) {
+            for (int v = 0; v < NV; v++) {
+                pb->rx[v][k] = pb->rx[v][n - 1];
+                pb->ry[v][k] = pb->ry[v][n - 1];
+            }
+            pb->inv11[k] = pb->inv11[n - 1];
+            pb->inv22[k] = pb->inv22[n - 1];
+            pb->l21[k] = pb->l21[n - 1];
+        }
+        for (; i < padded; i += 8) mass8_avx2(pb, i, cells);
+        return;
+    }
+#endif
+    (void)simd;
+    for (; i < n; i++) pb->mass[i] = mass_scalar(pb, i, cells);
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* P_col: gate, prune, integrate, combine (measurements.collision_probability's block loop)     */
+/* ------------------------------------------------------------------------------------------ */
+typedef struct {
+    const int64_t *rows;
+    Py_ssize_t n_rows;
+    const float *px, *py; /* (S * T,) sample positions, float32 */
+    const int64_t *n_i, *t_i;
+    const float *cx, *cy, *gate2; /* (K,) */
+    Py_ssize_t K;
+    const double *mode_rows; /* (10, N * M * T) */
+    Py_ssize_t nmt;
+    const double *point_rows; /* (4, S * T) */
+    Py_ssize_t st;
+    const uint8_t *mode_ok; /* (N, M) */
+    const float *cells;
+    double *log_free; /* (S * T,) */
+    double ego_a, ego_b;
+    Py_ssize_t T, M;
+    int simd;
+} pcol_args;
+
+static const double EX[NV] = {1, 1, -1, -1, -1, -1, 1, 1};
+static const double EY[NV] = {1, 1, 1, 1, -1, -1, -1, -1};
+static const double SX[NV] = {1, 1, 1, -1, -1, -1, -1, 1};
+static const double SY[NV] = {-1, 1, 1, 1, 1, -1, -1, -1};
+
+typedef struct {
+    int64_t g[BATCH];
+    int n;
+} triple_list;
+
+static void flush(pair_batch *pb, triple_list *tl, const pcol_args *a) {
+    if (pb->n) batch_masses(pb, a->cells, a->simd);
+    double acc[BATCH];
+    for (int j = 0; j < tl->n; j++) acc[j] = 0.0;
+    for (int i = 0; i < pb->n; i++) acc[pb->triple[i]] += pb->mass[i] * pb->weight[i];
+    for (int j = 0; j < tl->n; j++) {
+        double p = acc[j];
+        if (p != 0.0) { /* NaN included, as np.flatnonzero */
+            const double cap = 1.0 - 1e-12;
+            a->log_free[tl->g[j]] += log1p(-(p > cap ? cap : p));
+        }
+    }
+    pb->n = 0;
+    tl->n = 0;
+}
+
+/* one (sample point, agent mode) pair: frame change, prune, octagon, Cholesky; appends the pair
+ * to the batch when it is kept (measurements._add_log_free, operation for operation) */
+static inline void push_pair(pair_batch *pb, int trip, const double *mr, Py_ssize_t nmt,
+                             Py_ssize_t col, const double *pr, Py_ssize_t st, Py_ssize_t g,
+                             double ego_a, double ego_b) {
+    double cos_psi = pr[2 * st + g], sin_psi = pr[3 * st + g];
+    double dx = mr[col] - pr[g], dy = mr[nmt + col] - pr[st + g];
+    double mx = cos_psi * dx + sin_psi * dy;
+    double my = -sin_psi * dx + cos_psi * dy;
+    double vxx = mr[2 * nmt + col], vyy = mr[3 * nmt + col], vxy = mr[4 * nmt + col];
+    double cc = cos_psi * cos_psi, ss = sin_psi * sin_psi, cs = cos_psi * sin_psi;
+    double cxx = cc * vxx + 2 * cs * vxy + ss * vyy;
+    double cyy = ss * vxx - 2 * cs * vxy + cc * vyy;
+    double cxy = (cc - ss) * vxy + cs * (vyy - vxx);
+    double m5 = mr[5 * nmt + col], m6 = mr[6 * nmt + col];
+    double c_rel = m5 * cos_psi + m6 * sin_psi;
+    double s_rel = m6 * cos_psi - m5 * sin_psi;
+    double ac = fabs(c_rel), as = fabs(s_rel);
+    double ah0 = mr[7 * nmt + col], ah1 = mr[8 * nmt + col];
+    double ext_x = ego_a + ah0 * ac + ah1 * as;
+    double ext_y = ego_b + ah0 * as + ah1 * ac;
+    if (!(fabs(mx) - ext_x < PRUNE_Z * sqrt(cxx) && fabs(my) - ext_y < PRUNE_Z * sqrt(cyy)))
+        return;
+    /* the octagon (measurements._octagon) */
+    int q1 = c_rel > 0 && s_rel >= 0, q2 = c_rel <= 0 && s_rel > 0, q3 = c_rel < 0 && s_rel <= 0;
+    double cr = q1 ? c_rel : q2 ? s_rel : q3 ? -c_rel : -s_rel;
+    double sr = q1 ? s_rel : q2 ? -c_rel : q3 ? -s_rel : c_rel;
+    int odd = q2 || !(q1 || q3);
+    double p = odd ? ah1 : ah0, q = odd ? ah0 : ah1;
+    double pc = p * cr, ps = p * sr, qc = q * cr, qs = q * sr;
+    int i = pb->n;
+    for (int v = 0; v < NV; v++) {
+        double vx = ego_a * EX[v] + pc * SX[v] - qs * SY[v];
+        double vy = ego_b * EY[v] + ps * SX[v] + qc * SY[v];
+        pb->rx[v][i] = (float)(vx - mx);
+        pb->ry[v][i] = (float)(vy - my);
+    }
+    /* the Cholesky factor (measurements._polygon_mass) */
+    double l11 = sqrt(cxx);
+    double l21 = cxy / l11;
+    double r = cyy - l21 * l21;
+    double l22 = sqrt(r > 1e-12 || r != r ? r : 1e-12);
+    pb->inv11[i] = (float)(1.0 / l11);
+    pb->inv22[i] = (float)(1.0 / l22);
+    pb->l21[i] = (float)l21;
+    pb->weight[i] = mr[9 * nmt + col];
+    pb->triple[i] = trip;
+    pb->n = i + 1;
+}
+
+static void pcol_run(const pcol_args *a, pair_batch *pb, triple_list *tl) {
+    const Py_ssize_t T = a->T, M = a->M;
+    pb->n = 0;
+    tl->n = 0;
+    for (Py_ssize_t r = 0; r < a->n_rows; r++) {
+        int64_t s = a->rows[r];
+        for (Py_ssize_t k = 0; k < a->K; k++) {
+            int64_t t = a->t_i[k], n = a->n_i[k];
+            Py_ssize_t g = (Py_ssize_t)(s * T + t);
+            float gx = a->px[g] - a->cx[k], gy = a->py[g] - a->cy[k];
+            if (!(gx * gx + gy * gy < a->gate2[k])) continue;
+            int trip = tl->n;
+            int before = pb->n;
+            for (Py_ssize_t m = 0; m < M; m++) {
+                if (!a->mode_ok[n * M + m]) continue;
+                Py_ssize_t col = (Py_ssize_t)((n * M + m) * T + t);
+                push_pair(pb, trip, a->mode_rows, a->nmt, col, a->point_rows, a->st, g,
+                          a->ego_a, a->ego_b);
+            }
+            if (pb->n > before) {
+                tl->g[trip] = g;
+                tl->n = trip + 1;
+            }
+            if (pb->n > BATCH - M || tl->n == BATCH) flush(pb, tl, a);
+        }
+    }
+    flush(pb, tl, a);
+}
+
+static PyObject *collision_log_free(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[13];
+    double ego_a, ego_b;
+    Py_ssize_t T, M;
+    int simd;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOddnnp", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
+                          &o[6], &o[7], &o[8], &o[9], &o[10], &o[11], &o[12], &ego_a, &ego_b, &T,
+                          &M, &simd))
+        return NULL;
+    static const char kinds[13] = {'q', 'f', 'f', 'q', 'q', 'f', 'f', 'f', 'd', 'd', 'b', 'f', 'd'};
+    static const char *names[13] = {"rows",   "px",         "py",        "n_i",     "t_i",
+                                    "cx",     "cy",         "gate2",     "mode_rows",
+                                    "point_rows", "mode_ok", "cells",     "log_free"};
+    rk_buf b[13];
+    memset(b, 0, sizeof(b));
+    for (int i = 0; i < 13; i++)
+        if (rk_get(o[i], &b[i], kinds[i], i == 12, names[i]) != 0) {
+            rk_release(b, 13);
+            return NULL;
+        }
+    pcol_args a;
+    a.rows = b[0].view.buf;
+    a.n_rows = rk_len(&b[0]);
+    a.px = b[1].view.buf;
+    a.py = b[2].view.buf;
+    a.n_i = b[3].view.buf;
+    a.t_i = b[4].view.buf;
+    a.cx = b[5].view.buf;
+    a.cy = b[6].view.buf;
+    a.gate2 = b[7].view.buf;
+    a.K = rk_len(&b[3]);
+    a.mode_rows = b[8].view.buf;
+    a.nmt = rk_len(&b[8]) / 10;
+    a.point_rows = b[9].view.buf;
+    a.st = rk_len(&b[9]) / 4;
+    a.mode_ok = b[10].view.buf;
+    a.cells = b[11].view.buf;
+    a.log_free = b[12].view.buf;
+    a.ego_a = ego_a;
+    a.ego_b = ego_b;
+    a.T = T;
+    a.M = M;
+    a.simd = simd && rk_use_avx2();
+    const char *bad = NULL;
+    Py_ssize_t n_agents = M > 0 ? rk_len(&b[10]) / M : 0;
+    if (T <= 0 || M <= 0 || M > BATCH / 2) bad = "T and M must be positive (M <= 256)";
+    else if (rk_len(&b[1]) != a.st || rk_len(&b[2]) != a.st || rk_len(&b[12]) != a.st)
+        bad = "px, py and log_free must have S * T entries (point_rows (4, S * T))";
+    else if (rk_len(&b[4]) != a.K || rk_len(&b[5]) != a.K || rk_len(&b[6]) != a.K ||
+             rk_len(&b[7]) != a.K)
+        bad = "n_i, t_i, cx, cy and gate2 must have the same length";
+    else if (rk_len(&b[8]) != 10 * n_agents * M * T || rk_len(&b[10]) != n_agents * M)
+        bad = "mode_rows must be (10, N * M * T) and mode_ok (N, M)";
+    else if (rk_len(&b[11]) != 4 * WEDGE_NH * WEDGE_NW)
+        bad = "cells must be the (NH * NW, 4) Owen's T cells";
+    for (Py_ssize_t r = 0; !bad && r < a.n_rows; r++)
+        if (a.rows[r] < 0 || (a.rows[r] + 1) * T > a.st) bad = "a row index is out of range";
+    for (Py_ssize_t k = 0; !bad && k < a.K; k++)
+        if (a.n_i[k] < 0 || a.n_i[k] >= n_agents || a.t_i[k] < 0 || a.t_i[k] >= T)
+            bad = "an (agent, step) index is out of range";
+    if (bad) {
+        rk_release(b, 13);
+        PyErr_SetString(PyExc_ValueError, bad);
+        return NULL;
+    }
+    pair_batch *pb = PyMem_RawMalloc(sizeof(pair_batch));
+    triple_list *tl = PyMem_RawMalloc(sizeof(triple_list));
+    if (!pb || !tl) {
+        PyMem_RawFree(pb);
+        PyMem_RawFree(tl);
+        rk_release(b, 13);
+        return PyErr_NoMemory();
+    }
+    Py_BEGIN_ALLOW_THREADS pcol_run(&a, pb, tl);
+    Py_END_ALLOW_THREADS PyMem_RawFree(pb);
+    PyMem_RawFree(tl);
+    rk_release(b, 13);
+    Py_RETURN_NONE;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* d_ref: Newton projection onto another route line (ReferenceLine.refine / interpolate)        */
+/* ------------------------------------------------------------------------------------------ */
+typedef struct {
+    const double *xy, *heading, *curvature; /* (P, 2), (P,), (P,) */
+    Py_ssize_t n;
+    double spacing, length;
+} ref_line;
+
+/* ReferenceLine.interpolate at one arc length: x, y, heading, curvature */
+static inline void ref_interp(const ref_line *L, double s, double *x, double *y, double *h,
+                              double *k) {
+    double u = s / L->spacing;
+    double fu = floor(u);
+    Py_ssize_t top = L->n - 2;
+    /* np.clip(np.floor(u).astype(int64), 0, n - 2); NaN casts to INT64_MIN, i.e. 0 */
+    Py_ssize_t i0 = fu >= 0.0 ? (fu > (double)top ? top : (Py_ssize_t)fu) : 0;
+    double f = u - (double)i0;
+    f = f < 0.0 ? 0.0 : (f > 1.0 ? 1.0 : f);
+    double x0 = L->xy[2 * i0], y0 = L->xy[2 * i0 + 1];
+    *x = x0 + f * (L->xy[2 * i0 + 2] - x0);
+    *y = y0 + f * (L->xy[2 * i0 + 3] - y0);
+    *h = L->heading[i0] + f * (L->heading[i0 + 1] - L->heading[i0]);
+    *k = L->curvature[i0] + f * (L->curvature[i0 + 1] - L->curvature[i0]);
+    int before = s < 0.0, after = s > L->length;
+    if (before || after) { /* straight extension beyond the ends */
+        *h = before ? L->heading[0] : L->heading[L->n - 1];
+        *k = 0.0;
+        double ext = before ? s : s - L->length;
+        double bx = before ? L->xy[0] : L->xy[2 * (L->n - 1)];
+        double by = before ? L->xy[1] : L->xy[2 * (L->n - 1) + 1];
+        *x = bx + ext * cos(*h);
+        *y = by + ext * sin(*h);
+    }
+}
+
+static inline double clip_nan(double v, double lo, double hi) {
+    return v < lo ? lo : (v > hi ? hi : v); /* NaN stays NaN, as np.clip */
+}
+
+static inline double min_nan(double a, double b) { /* np.minimum: NaN wins */
+    if (a != a) return a;
+    if (b != b) return b;
+    return a < b ? a : b;
+}
+
+/* ReferenceLine.refine(p, s_guess, iterations): the lateral offset d */
+static inline double ref_offset(const ref_line *L, double px, double py, double s, int iters) {
+    double x, y, h, k;
+    for (int it = 0; it < iters; it++) {
+        ref_interp(L, s, &x, &y, &h, &k);
+        double dx = px - x, dy = py - y;
+        double c = cos(h), sn = sin(h);
+        double along = dx * c + dy * sn;
+        double lat = -dx * sn + dy * c;
+        s = s + along / clip_nan(1.0 - k * lat, 0.2, 5.0);
+    }
+    ref_interp(L, s, &x, &y, &h, &k);
+    return -(px - x) * sin(h) + (py - y) * cos(h);
+}
+
+/* reference_distance's loop for one line q: best[s, t] = min(best, |d_q|) for the samples not
+ * on line q (route_index != q), Newton-projected from s0_q + the distance travelled */
+static PyObject *reference_distance_line(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[7];
+    double spacing, s0_q;
+    long long q;
+    int iters;
+    if (!PyArg_ParseTuple(args, "OOOOOOOddLi", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6],
+                          &spacing, &s0_q, &q, &iters))
+        return NULL;
+    static const char kinds[7] = {'d', 'd', 'd', 'q', 'd', 'd', 'd'};
+    static const char *names[7] = {"line_xy", "heading", "curvature", "route_index",
+                                   "xy",      "s",       "best"};
+    rk_buf b[7];
+    memset(b, 0, sizeof(b));
+    for (int i = 0; i < 7; i++)
+        if (rk_get(o[i], &b[i], kinds[i], i == 6, names[i]) != 0) {
+            rk_release(b, 7);
+            return NULL;
+        }
+    ref_line L = {b[0].view.buf, b[1].view.buf, b[2].view.buf, rk_len(&b[1]), spacing, 0.0};
+    L.length = (double)(L.n - 1) * spacing;
+    const int64_t *route = b[3].view.buf;
+    const double *xy = b[4].view.buf, *sa = b[5].view.buf;
+    double *best = b[6].view.buf;
+    Py_ssize_t S = rk_len(&b[3]);
+    Py_ssize_t m = S > 0 ? rk_len(&b[5]) / S : 0; /* points per sample incl. t = 0 */
+    const char *bad = NULL;
+    if (L.n < 2 || rk_len(&b[0]) != 2 * L.n || rk_len(&b[2]) != L.n)
+        bad = "the line needs >= 2 points: xy (P, 2), heading and curvature (P,)";
+    else if (m < 2 || rk_len(&b[5]) != S * m || rk_len(&b[4]) != 2 * S * m ||
+             rk_len(&b[6]) != S * (m - 1))
+        bad = "xy (S, m, 2), s (S, m) and best (S, m - 1) do not match";
+    if (bad) {
+        rk_release(b, 7);
+        PyErr_SetString(PyExc_ValueError, bad);
+        return NULL;
+    }
+    Py_BEGIN_ALLOW_THREADS for (Py_ssize_t i = 0; i < S; i++) {
+        if (route[i] == q) continue;
+        const double *si = sa + i * m, *pi = xy + 2 * i * m;
+        for (Py_ssize_t t = 1; t < m; t++) {
+            double d = ref_offset(&L, pi[2 * t], pi[2 * t + 1], s0_q + (si[t] - si[0]), iters);
+            double *out = best + i * (m - 1) + (t - 1);
+            *out = min_nan(*out, fabs(d));
+        }
+    }
+    Py_END_ALLOW_THREADS rk_release(b, 7);
+    Py_RETURN_NONE;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* d_sdf: circles of the ego footprint against padded obstacle polygons                         */
+/* ------------------------------------------------------------------------------------------ */
+/* geometry.polygon.signed_distance for one point and one padded polygon (V vertices) */
+static double signed_distance_one(double px, double py, const double *poly, Py_ssize_t V) {
+    double dmin = INFINITY;
+    int crossings = 0, nan_seen = 0;
+    for (Py_ssize_t v = 0; v < V; v++) {
+        Py_ssize_t w = v + 1 == V ? 0 : v + 1;
+        double ax = poly[2 * v], ay = poly[2 * v + 1], bx = poly[2 * w], by = poly[2 * w + 1];
+        double abx = bx - ax, aby = by - ay;
+        double apx = px - ax, apy = py - ay;
+        double len2 = abx * abx + aby * aby;
+        len2 = len2 > 1e-12 || len2 != len2 ? len2 : 1e-12;
+        double f = clip_nan((apx * abx + apy * aby) / len2, 0.0, 1.0);
+        double dx = apx - f * abx, dy = apy - f * aby;
+        double d2 = dx * dx + dy * dy;
+        if (d2 != d2) nan_seen = 1;
+        else if (d2 < dmin) dmin = d2;
+        int straddle = (ay > py) != (by > py);
+        double x_cross = ax + (py - ay) * abx / (aby == 0 ? 1.0 : aby);
+        crossings += straddle && x_cross > px;
+    }
+    double dist = sqrt(nan_seen ? NAN : dmin);
+    return crossings % 2 == 1 ? -dist : dist;
+}
+
+/* obstacle_distance's loop: out[s, t] = min(out, distance of the footprint's circles to every
+ * obstacle within reach) for the sample rows given (geometry.footprint / polygon, exactly) */
+static PyObject *obstacle_distance_rows(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[11];
+    Py_ssize_t T;
+    double radius, d_max;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOndd", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
+                          &o[6], &o[7], &o[8], &o[9], &o[10], &T, &radius, &d_max))
+        return NULL;
+    static const char kinds[11] = {'q', 'f', 'f', 'd', 'd', 'f', 'd', 'd', 'd', 'd', 'd'};
+    static const char *names[11] = {"rows",   "px",    "py",      "xy",     "yaw", "reach",
+                                    "circle_reach", "centre", "polys", "offsets", "out"};
+    rk_buf b[11];
+    memset(b, 0, sizeof(b));
+    for (int i = 0; i < 11; i++)
+        if (rk_get(o[i], &b[i], kinds[i], i == 10, names[i]) != 0) {
+            rk_release(b, 11);
+            return NULL;
+        }
+    const int64_t *rows = b[0].view.buf;
+    const float *px = b[1].view.buf, *py = b[2].view.buf, *reach = b[5].view.buf;
+    const double *xy = b[3].view.buf, *yaw = b[4].view.buf, *creach = b[6].view.buf;
+    const double *cen = b[7].view.buf, *polys = b[8].view.buf, *offs = b[9].view.buf;
+    double *out = b[10].view.buf;
+    Py_ssize_t R = rk_len(&b[0]), ST = rk_len(&b[4]), O = rk_len(&b[6]), n_c = rk_len(&b[9]);
+    Py_ssize_t V = O > 0 ? rk_len(&b[8]) / (2 * O) : 0;
+    const char *bad = NULL;
+    if (T <= 0 || rk_len(&b[1]) != ST || rk_len(&b[2]) != ST || rk_len(&b[3]) != 2 * ST ||
+        rk_len(&b[10]) != ST || ST % T != 0)
+        bad = "px, py, yaw, out (S * T,) and xy (S * T, 2) do not match";
+    else if (rk_len(&b[5]) != O || rk_len(&b[7]) != 2 * O || V < 1 ||
+             rk_len(&b[8]) != 2 * O * V)
+        bad = "reach, circle_reach (O,), centre (O, 2) and polys (O, V, 2) do not match";
+    else if (n_c < 1)
+        bad = "the footprint needs at least one circle";
+    for (Py_ssize_t r = 0; !bad && r < R; r++)
+        if (rows[r] < 0 || (rows[r] + 1) * T > ST) bad = "a row index is out of range";
+    if (bad) {
+        rk_release(b, 11);
+        PyErr_SetString(PyExc_ValueError, bad);
+        return NULL;
+    }
+    Py_BEGIN_ALLOW_THREADS for (Py_ssize_t r = 0; r < R; r++) {
+        for (Py_ssize_t g = rows[r] * T; g < (rows[r] + 1) * T; g++) {
+            double c = 0.0, sn = 0.0;
+            int trig = 0;
+            for (Py_ssize_t j = 0; j < O; j++) {
+                float dx = px[g] - (float)cen[2 * j], dy = py[g] - (float)cen[2 * j + 1];
+                if (!(dx * dx + dy * dy < reach[j])) continue;
+                if (!trig) {
+                    c = cos(yaw[g]);
+                    sn = sin(yaw[g]);
+                    trig = 1;
+                }
+                double sd = 0.0;
+                for (Py_ssize_t n = 0; n < n_c; n++) {
+                    double cx = xy[2 * g] + offs[n] * c, cy = xy[2 * g + 1] + offs[n] * sn;
+                    double ex = cx - cen[2 * j], ey = cy - cen[2 * j + 1];
+                    double v = ex * ex + ey * ey < creach[j]
+                                   ? signed_distance_one(cx, cy, polys + 2 * j * V, V)
+                                   : d_max + radius;
+                    sd = n == 0 ? v : min_nan(sd, v);
+                }
+                out[g] = min_nan(out[g], sd - radius);
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS rk_release(b, 11);
+    Py_RETURN_NONE;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* module                                                                                      */
+/* ------------------------------------------------------------------------------------------ */
+static PyObject *cpu_features(PyObject *self, PyObject *noargs) {
+    (void)self;
+    (void)noargs;
+#if RK_HAVE_AVX2
+    __builtin_cpu_init();
+    return Py_BuildValue("{s:O,s:O,s:O}", "compiled_avx2", Py_True, "avx2",
+                         __builtin_cpu_supports("avx2") ? Py_True : Py_False, "fma",
+                         __builtin_cpu_supports("fma") ? Py_True : Py_False);
+#else
+    return Py_BuildValue("{s:O,s:O,s:O}", "compiled_avx2", Py_False, "avx2", Py_False, "fma",
+                         Py_False);
+#endif
+}
+
+static PyMethodDef methods[] = {
+    {"collision_log_free", collision_log_free, METH_VARARGS,
+     "collision_log_free(rows, px, py, n_i, t_i, cx, cy, gate2, mode_rows, point_rows, mode_ok, "
+     "cells, log_free, ego_a, ego_b, T, M, simd): add log(1 - P_agent) of every gated (sample, "
+     "step, agent) triple of the given sample rows to log_free, in place."},
+    {"reference_distance_line", reference_distance_line, METH_VARARGS,
+     "reference_distance_line(line_xy, heading, curvature, route_index, xy, s, best, spacing, "
+     "s0_q, q, iterations): best = min(best, |d|) on line q for the samples on other lines."},
+    {"obstacle_distance_rows", obstacle_distance_rows, METH_VARARGS,
+     "obstacle_distance_rows(rows, px, py, xy, yaw, reach, circle_reach, centre, polys, offsets, "
+     "out, T, radius, d_max): out = min(out, footprint-to-obstacle distances) in place."},
+    {"cpu_features", cpu_features, METH_NOARGS,
+     "cpu_features() -> {'compiled_avx2', 'avx2', 'fma'}: what this build and this CPU offer."},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT,
+    .m_name = "_kernels_c",
+    .m_doc = "Compiled kernels of riskmap.measurements (see riskmap/_kernels.py).",
+    .m_size = -1,
+    .m_methods = methods,
+};
+
+PyMODINIT_FUNC PyInit__kernels_c(void) {
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL) return NULL;
+    if (PyModule_AddIntConstant(m, "VERSION", KERNELS_VERSION) != 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}
