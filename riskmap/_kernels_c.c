@@ -28,7 +28,7 @@
 
 /* bumped whenever a kernel's arguments or results change; riskmap/_kernels.py refuses a build
  * whose version differs from the one it expects (a stale in-place build after a pull) */
-#define KERNELS_VERSION 3
+#define KERNELS_VERSION 4
 
 /* constants of riskmap/measurements.py (checked against it by riskmap/_kernels.py) */
 #define PRUNE_Z 3.3
@@ -96,7 +96,7 @@ typedef struct {
 
 /* T(h, t_end / h) of measurements._owen_t for one edge end: the table is float32, the bilinear
  * weights float64 (numpy promotes float32 - intp to float64) */
-static inline double owen_one(const float *cells, float h, float t) {
+static inline double owen_one(const float *table, float h, float t) {
     float hi = h * (float)((WEDGE_NH - 1) / 6.0);
     long i0 = (long)hi;
     if (i0 > WEDGE_NH - 2) i0 = WEDGE_NH - 2;
@@ -106,12 +106,14 @@ static inline double owen_one(const float *cells, float h, float t) {
     long j0 = (long)aw;
     if (j0 > WEDGE_NW - 2) j0 = WEDGE_NW - 2;
     double fw = (double)aw - (double)j0;
-    const float *c = cells + 4 * (i0 * WEDGE_NW + j0);
-    double val = (double)c[0] + fw * (double)c[1] + fh * ((double)c[2] + fw * (double)c[3]);
+    /* the cell's bilinear coefficients, as measurements._owen_t_cells computes them (float32) */
+    const float *v0 = table + i0 * WEDGE_NW + j0, *v1 = v0 + WEDGE_NW;
+    float c0 = v0[0], c1 = v0[1] - v0[0], c2 = v1[0] - v0[0], c3 = v1[1] - v1[0] - v0[1] + v0[0];
+    double val = (double)c0 + fw * (double)c1 + fh * ((double)c2 + fw * (double)c3);
     return copysign(val, (double)w);
 }
 
-static double mass_scalar(const pair_batch *pb, int i, const float *cells) {
+static double mass_scalar(const pair_batch *pb, int i, const float *table) {
     float z1[NV], z2[NV];
     float inv11 = pb->inv11[i], inv22 = pb->inv22[i], l21 = pb->l21[i];
     for (int v = 0; v < NV; v++) {
@@ -135,7 +137,7 @@ static double mass_scalar(const pair_batch *pb, int i, const float *cells) {
         float seg2 = (t_a <= 0.0f && t_b >= 0.0f) ? h * h : (da < db ? da : db);
         if (!(real && seg2 < WEDGE_SEG_Z2 && h < WEDGE_H_MAX)) continue;
         double sign = cross >= 0.0f ? 1.0 : -1.0;
-        sum += sign * (owen_one(cells, h, t_b) - owen_one(cells, h, t_a));
+        sum += sign * (owen_one(table, h, t_b) - owen_one(table, h, t_a));
     }
     double total = (inside ? 1.0 : 0.0) - sum;
     return total < 0.0 ? 0.0 : (total > 1.0 ? 1.0 : total);
@@ -143,7 +145,7 @@ static double mass_scalar(const pair_batch *pb, int i, const float *cells) {
 
 #if RK_HAVE_AVX2
 /* owen_one for 8 edges: results in two float64 vectors (lanes 0-3, 4-7) */
-__attribute__((target("avx2"))) static inline void owen8(const float *cells, __m256 h, __m256 t,
+__attribute__((target("avx2"))) static inline void owen8(const float *table, __m256 h, __m256 t,
                                                          __m256d *lo, __m256d *hi_out) {
     const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
     __m256 hi = _mm256_mul_ps(h, _mm256_set1_ps((float)((WEDGE_NH - 1) / 6.0)));
@@ -157,14 +159,31 @@ __attribute__((target("avx2"))) static inline void owen8(const float *cells, __m
     __m256i j0 = _mm256_cvttps_epi32(aw);
     j0 = _mm256_max_epi32(_mm256_min_epi32(j0, _mm256_set1_epi32(WEDGE_NW - 2)),
                           _mm256_setzero_si256());
-    __m256i idx = _mm256_slli_epi32(
-        _mm256_add_epi32(_mm256_mullo_epi32(i0, _mm256_set1_epi32(WEDGE_NW)), j0), 2);
-    __m256 c0 = _mm256_i32gather_ps(cells, idx, 4);
-    __m256 c1 = _mm256_i32gather_ps(cells + 1, idx, 4);
-    __m256 c2 = _mm256_i32gather_ps(cells + 2, idx, 4);
-    __m256 c3 = _mm256_i32gather_ps(cells + 3, idx, 4);
+    /* each lane reads its cell's corners v00 v01 (one row) and v10 v11 (the next) from the
+     * 248 KB table (it stays in L2, unlike a table of coefficients) and forms the coefficients
+     * with measurements._owen_t_cells' float32 operations */
+    int32_t idx[8];
+    _mm256_storeu_si256(
+        (__m256i *)idx,
+        _mm256_add_epi32(_mm256_mullo_epi32(i0, _mm256_set1_epi32(WEDGE_NW)), j0));
     const __m256d sign64 = _mm256_set1_pd(-0.0);
     for (int half = 0; half < 2; half++) {
+        const int *ix = idx + 4 * half;
+        const __m128 z = _mm_setzero_ps();
+        __m128 a = _mm_loadh_pi(_mm_loadl_pi(z, (const __m64 *)(table + ix[0])),
+                                (const __m64 *)(table + ix[1]));
+        __m128 b = _mm_loadh_pi(_mm_loadl_pi(z, (const __m64 *)(table + ix[2])),
+                                (const __m64 *)(table + ix[3]));
+        __m128 c = _mm_loadh_pi(_mm_loadl_pi(z, (const __m64 *)(table + ix[0] + WEDGE_NW)),
+                                (const __m64 *)(table + ix[1] + WEDGE_NW));
+        __m128 d = _mm_loadh_pi(_mm_loadl_pi(z, (const __m64 *)(table + ix[2] + WEDGE_NW)),
+                                (const __m64 *)(table + ix[3] + WEDGE_NW));
+        __m128 v00 = _mm_shuffle_ps(a, b, _MM_SHUFFLE(2, 0, 2, 0));
+        __m128 v01 = _mm_shuffle_ps(a, b, _MM_SHUFFLE(3, 1, 3, 1));
+        __m128 v10 = _mm_shuffle_ps(c, d, _MM_SHUFFLE(2, 0, 2, 0));
+        __m128 v11 = _mm_shuffle_ps(c, d, _MM_SHUFFLE(3, 1, 3, 1));
+        __m128 r0 = v00, r1 = _mm_sub_ps(v01, v00), r2 = _mm_sub_ps(v10, v00);
+        __m128 r3 = _mm_add_ps(_mm_sub_ps(_mm_sub_ps(v11, v10), v01), v00);
         __m128 hh = half ? _mm256_extractf128_ps(hi, 1) : _mm256_castps256_ps128(hi);
         __m128i ii = half ? _mm256_extracti128_si256(i0, 1) : _mm256_castsi256_si128(i0);
         __m128 aa = half ? _mm256_extractf128_ps(aw, 1) : _mm256_castps256_ps128(aw);
@@ -172,9 +191,8 @@ __attribute__((target("avx2"))) static inline void owen8(const float *cells, __m
         __m128 ww = half ? _mm256_extractf128_ps(w, 1) : _mm256_castps256_ps128(w);
         __m256d fh = _mm256_sub_pd(_mm256_cvtps_pd(hh), _mm256_cvtepi32_pd(ii));
         __m256d fw = _mm256_sub_pd(_mm256_cvtps_pd(aa), _mm256_cvtepi32_pd(jj));
-#define RK_HALF(v) _mm256_cvtps_pd(half ? _mm256_extractf128_ps(v, 1) : _mm256_castps256_ps128(v))
-        __m256d d0 = RK_HALF(c0), d1 = RK_HALF(c1), d2 = RK_HALF(c2), d3 = RK_HALF(c3);
-#undef RK_HALF
+        __m256d d0 = _mm256_cvtps_pd(r0), d1 = _mm256_cvtps_pd(r1);
+        __m256d d2 = _mm256_cvtps_pd(r2), d3 = _mm256_cvtps_pd(r3);
         __m256d val = _mm256_add_pd(
             _mm256_add_pd(d0, _mm256_mul_pd(fw, d1)),
             _mm256_mul_pd(fh, _mm256_add_pd(d2, _mm256_mul_pd(fw, d3))));
@@ -189,7 +207,7 @@ __attribute__((target("avx2"))) static inline void owen8(const float *cells, __m
 
 /* mass_scalar for the 8 pairs i .. i + 7 */
 __attribute__((target("avx2"))) static void mass8_avx2(pair_batch *pb, int i,
-                                                       const float *cells) {
+                                                       const float *table) {
     const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
     const __m256 zero = _mm256_setzero_ps();
     const __m256 eps = _mm256_set1_ps(1e-6f);
@@ -229,8 +247,8 @@ __attribute__((target("avx2"))) static void mass8_avx2(pair_batch *pb, int i,
                                 _mm256_cmp_ps(h, _mm256_set1_ps(WEDGE_H_MAX), _CMP_LT_OQ)));
         if (_mm256_movemask_ps(near) == 0) continue;
         __m256d tb_lo, tb_hi, ta_lo, ta_hi;
-        owen8(cells, h, t_b, &tb_lo, &tb_hi);
-        owen8(cells, h, t_a, &ta_lo, &ta_hi);
+        owen8(table, h, t_b, &tb_lo, &tb_hi);
+        owen8(table, h, t_a, &ta_lo, &ta_hi);
         /* sign: +1 where cross >= 0, else -1 */
         __m256 sgn = _mm256_blendv_ps(_mm256_set1_ps(-1.0f), _mm256_set1_ps(1.0f), nonneg);
         __m256d s_lo = _mm256_cvtps_pd(_mm256_castps256_ps128(sgn));
@@ -272,7 +290,7 @@ static int rk_use_avx2(void) {
 #endif
 }
 
-static void batch_masses(pair_batch *pb, const float *cells, int simd) {
+static void batch_masses(pair_batch *pb, const float *table, int simd) {
     int n = pb->n, i = 0;
 #if RK_HAVE_AVX2
     if (simd) {
@@ -287,12 +305,12 @@ static void batch_masses(pair_batch *pb, const float *cells, int simd) {
             pb->inv22[k] = pb->inv22[n - 1];
             pb->l21[k] = pb->l21[n - 1];
         }
-        for (; i < padded; i += 8) mass8_avx2(pb, i, cells);
+        for (; i < padded; i += 8) mass8_avx2(pb, i, table);
         return;
     }
 #endif
     (void)simd;
-    for (; i < n; i++) pb->mass[i] = mass_scalar(pb, i, cells);
+    for (; i < n; i++) pb->mass[i] = mass_scalar(pb, i, table);
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -310,7 +328,7 @@ typedef struct {
     const double *point_rows; /* (4, S * T) */
     Py_ssize_t st;
     const uint8_t *mode_ok; /* (N, M) */
-    const float *cells;
+    const float *table;
     double *log_free; /* (S * T,) */
     double ego_a, ego_b;
     Py_ssize_t T, M;
@@ -328,7 +346,7 @@ typedef struct {
 } triple_list;
 
 static void flush(pair_batch *pb, triple_list *tl, const pcol_args *a) {
-    if (pb->n) batch_masses(pb, a->cells, a->simd);
+    if (pb->n) batch_masses(pb, a->table, a->simd);
     double acc[BATCH];
     for (int j = 0; j < tl->n; j++) acc[j] = 0.0;
     for (int i = 0; i < pb->n; i++) acc[pb->triple[i]] += pb->mass[i] * pb->weight[i];
@@ -435,7 +453,7 @@ static PyObject *collision_log_free(PyObject *self, PyObject *args) {
     static const char kinds[13] = {'q', 'f', 'f', 'q', 'q', 'f', 'f', 'f', 'd', 'd', 'b', 'f', 'd'};
     static const char *names[13] = {"rows",   "px",         "py",        "n_i",     "t_i",
                                     "cx",     "cy",         "gate2",     "mode_rows",
-                                    "point_rows", "mode_ok", "cells",     "log_free"};
+                                    "point_rows", "mode_ok", "table",     "log_free"};
     rk_buf b[13];
     memset(b, 0, sizeof(b));
     for (int i = 0; i < 13; i++)
@@ -459,7 +477,7 @@ static PyObject *collision_log_free(PyObject *self, PyObject *args) {
     a.point_rows = b[9].view.buf;
     a.st = rk_len(&b[9]) / 4;
     a.mode_ok = b[10].view.buf;
-    a.cells = b[11].view.buf;
+    a.table = b[11].view.buf;
     a.log_free = b[12].view.buf;
     a.ego_a = ego_a;
     a.ego_b = ego_b;
@@ -476,8 +494,8 @@ static PyObject *collision_log_free(PyObject *self, PyObject *args) {
         bad = "n_i, t_i, cx, cy and gate2 must have the same length";
     else if (rk_len(&b[8]) != 10 * n_agents * M * T || rk_len(&b[10]) != n_agents * M)
         bad = "mode_rows must be (10, N * M * T) and mode_ok (N, M)";
-    else if (rk_len(&b[11]) != 4 * WEDGE_NH * WEDGE_NW)
-        bad = "cells must be the (NH * NW, 4) Owen's T cells";
+    else if (rk_len(&b[11]) != WEDGE_NH * WEDGE_NW)
+        bad = "table must be the (NH, NW) table of Owen's T (measurements.wedge_table)";
     for (Py_ssize_t r = 0; !bad && r < a.n_rows; r++)
         if (a.rows[r] < 0 || (a.rows[r] + 1) * T > a.st) bad = "a row index is out of range";
     for (Py_ssize_t k = 0; !bad && k < a.K; k++)
@@ -735,7 +753,7 @@ static PyObject *cpu_features(PyObject *self, PyObject *noargs) {
 static PyMethodDef methods[] = {
     {"collision_log_free", collision_log_free, METH_VARARGS,
      "collision_log_free(rows, px, py, n_i, t_i, cx, cy, gate2, mode_rows, point_rows, mode_ok, "
-     "cells, log_free, ego_a, ego_b, T, M, simd): add log(1 - P_agent) of every gated (sample, "
+     "table, log_free, ego_a, ego_b, T, M, simd): add log(1 - P_agent) of every gated (sample, "
      "step, agent) triple of the given sample rows to log_free, in place."},
     {"reference_distance_line", reference_distance_line, METH_VARARGS,
      "reference_distance_line(line_xy, heading, curvature, route_index, xy, s, best, spacing, "

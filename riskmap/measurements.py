@@ -520,7 +520,7 @@ class CollisionSetup:
             self.mode_rows,
             np.ascontiguousarray(self.point_rows),
             np.ascontiguousarray(self.mode_ok, dtype=np.uint8),
-            _owen_t_cells(),
+            np.ascontiguousarray(wedge_table()),
         )
 
     @classmethod

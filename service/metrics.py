@@ -12,6 +12,8 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from riskmap import _kernels
+
 STAGES: tuple[str, ...] = ("decode", "context", "inference", "planning", "encode", "total")
 # seconds: sub-millisecond stages (decode, encode) up to overruns of a 100 ms cycle
 STAGE_BUCKETS: tuple[float, ...] = (
@@ -47,7 +49,8 @@ class ServiceMetrics:
     ``riskmap_plan_requests_total{code,encoding}``, ``riskmap_plan_in_flight``,
     ``riskmap_plan_over_budget_total``, ``riskmap_plan_status_total{status}``,
     ``riskmap_plan_degraded_total{reason}``, ``riskmap_plan_shed_total``,
-    ``riskmap_planning_ms_per_sample``, ``riskmap_ready`` and ``riskmap_model_info``.
+    ``riskmap_planning_ms_per_sample``, ``riskmap_ready``, ``riskmap_model_info`` and
+    ``riskmap_kernels_info{backend, reason}``.
     """
 
     def __init__(self) -> None:
@@ -93,6 +96,13 @@ class ServiceMetrics:
         )
         self.ready = Gauge("riskmap_ready", "1 once the model is loaded and warm.", registry=r)
         self.model_info = Info("riskmap_model", "The model that plans.", registry=r)
+        self.kernels_info = Info(
+            "riskmap_kernels",
+            "The planner's measurement kernels: c-avx2, c-scalar or numpy (the fallback).",
+            registry=r,
+        )
+        k = _kernels.status()
+        self.kernels_info.info({"backend": k["backend"], "reason": k["reason"]})
         for stage in STAGES:
             self.stage_seconds.labels(stage)
         for status in ("ok", "degraded", "fallback"):

@@ -29,11 +29,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from riskmap import _kernels
 from riskmap.context import DrivingContext
 from riskmap.contract import RISK_COMPONENTS, parse_request
 from riskmap.cost import CHANNELS, CostParams, default_params
 from riskmap.errors import RequestError
-from riskmap.planner import HANDSET_MODEL, build_response, plan, stage_ms
+from riskmap.planner import HANDSET_MODEL, build_response, plan, plan_trajectory, stage_ms
 from riskmap.prediction import Prediction, constant_velocity
 from riskmap.synthetic import LANE_WIDTH, straight_road
 from service import codecs
@@ -256,10 +257,7 @@ class OnnxModel:
             )
         import onnxruntime as ort  # only where a learned model is configured
 
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts = predictor_session_options(ort, threads)
         try:
             self.sessions = {
                 name: ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"])
@@ -316,6 +314,24 @@ class OnnxModel:
 
     def close(self) -> None:
         self.sessions.clear()
+
+
+def predictor_session_options(ort: Any, threads: int) -> Any:
+    """onnxruntime session options of the model's graphs (measured in ``bench/model.py`` and
+    ``docs/results.md``): every graph optimisation, one sequential stream, ``threads`` intra-op
+    threads (one per worker by default: a second thread ran 2x slower on the shared 2 cores),
+    the memory arena and memory patterns on (buffers reused across runs), and with several
+    threads no spinning (idle pool threads would take the planner's core)."""
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.enable_cpu_mem_arena = True
+    opts.enable_mem_pattern = True
+    if threads > 1:
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return opts
 
 
 def load_model(settings: Settings) -> PlanningModel:
@@ -502,6 +518,9 @@ class PlanningRuntime:
         """Load the model (raises :class:`ModelLoadError`: the worker must not start)."""
         self.model = load_model(self.settings)
         logger.info("model loaded: %s (%s)", self.model.ref, self.model.kind)
+        k = _kernels.status()
+        log = logger.info if k["backend"] != "numpy" else logger.warning
+        log("planner kernels: %s (%s)", k["backend"], k["reason"])
 
     def warm_up(self) -> None:
         """Run ``warmup_runs`` real plans (both encodings) and then mark the runtime ready.
@@ -594,7 +613,9 @@ class PlanningRuntime:
                     f"before planning, an estimated {per:.3f} ms per sample with "
                     f"{ctx.num_agents} agents; floor {s.min_samples})"
                 )
-        result = plan(ctx, inference.prediction, inference.params, samples)
+        # without per-sample values in the answer, the exact lazy selection gives plan's choice
+        planner = plan_trajectory if opts.return_ == "trajectory" else plan
+        result = planner(ctx, inference.prediction, inference.params, samples)
         t4 = time.perf_counter()
         if ctx.warnings:
             degraded.append("clipped")
@@ -656,6 +677,7 @@ class PlanningRuntime:
             budget_ms=s.budget_ms,
             min_samples=s.min_samples,
             threads=s.threads,
+            kernels=_kernels.status(),
             limits={
                 "max_agents": s.max_agents,
                 "max_polylines": s.max_polylines,
@@ -683,6 +705,7 @@ __all__ = [
     "agent_class",
     "agent_factor",
     "load_model",
+    "predictor_session_options",
     "register_adapter",
     "sha256_file",
     "verify_files",
