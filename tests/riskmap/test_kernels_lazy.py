@@ -147,9 +147,8 @@ def test_a_negative_collision_weight_takes_the_full_path() -> None:
 def test_the_comparison_covered_enough(tally: Tally) -> None:
     """Runs last in this module: the scenes above numbered >= 200, included fallbacks, and the
     lazy path integrated P_col for a minority of the samples in a typical scene."""
-    print(
-        f"\nlazy selection: {tally.scenes} scenes, {tally.fallback} fallbacks, median share {np.median(tally.share):.2f}"
-    )
+    share = float(np.median(tally.share))
+    print(f"\nlazy: {tally.scenes} scenes, {tally.fallback} fallbacks, median share {share:.2f}")
     assert tally.scenes >= 200, tally.scenes
     assert tally.fallback >= 3, tally.fallback
     assert np.median(tally.share) < 0.5, np.median(tally.share)
