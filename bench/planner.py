@@ -1,14 +1,25 @@
-"""Latency benchmark of the numpy planner, ``riskmap.planner.plan``.
+"""Latency benchmark of the planner, ``riskmap.planner.plan``, before and after side by side.
 
 Times one planning cycle (lattice + measurements + cost + hard constraints + selection) for
 num_samples 100 / 400 / 900 x agents 0 / 8 / 32 / 64, every agent with a 6-mode SeqMVN
-prediction. Request parsing and context building (``DrivingContext.from_request``) are not part
-of the planner and are timed separately, as one extra row (32 agents). Building the prediction
-is not timed (it stands in for the network's inference).
+prediction, in up to three variants timed in the same run, call by call in turn (so that the
+machine's load weighs on all alike):
+
+- ``numpy``: ``plan`` with the numpy kernels (``RISKMAP_KERNELS=numpy``: the code before #19);
+- ``compiled``: ``plan`` with the compiled kernels (every sample evaluated, as for ``summary``
+  and ``full`` answers);
+- ``lazy``: ``plan_trajectory``, the exact lazy selection (``return: "trajectory"``), compiled.
+
+The numpy variant is slow: it runs every ``--baseline-every``-th round only. Every variant's
+choice is checked against the first's (same selected sample, same trajectory). Request parsing
+and context building (``DrivingContext.from_request``) are not part of the planner and are
+timed separately, as one extra row (32 agents). Building the prediction is not timed (it stands
+in for the network's inference).
 
 Usage::
 
-    python bench/planner.py [--runs 200] [--out bench/results/planner.json] [--quick]
+    python bench/planner.py [--runs 200] [--variants numpy compiled lazy] [--quick]
+                            [--out bench/results/planner.json]
 
 Scenes are urban and seeded (the same ``--seed`` gives the same scenes): a 3-lane one-way
 approach along +x (lanes at y = 0, 3.5, 7 m; the ego in the middle lane at 10 m/s, the route is
@@ -55,9 +66,10 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from riskmap import _kernels  # noqa: E402
 from riskmap.context import HISTORY_T, DrivingContext  # noqa: E402
 from riskmap.contract import AGENT_TYPES, AgentType  # noqa: E402
-from riskmap.planner import plan  # noqa: E402
+from riskmap.planner import PlanResult, plan, plan_trajectory  # noqa: E402
 from riskmap.prediction import FUTURE_T, ConstantVelocityConfig, Prediction  # noqa: E402
 from riskmap.synthetic import LANE_WIDTH, straight_road  # noqa: E402
 from riskmap.types import NDArrayF64  # noqa: E402
@@ -70,11 +82,21 @@ DEFAULT_RUNS, QUICK_RUNS, WARMUP = 200, 20, 5
 SCENES_PER_CONFIG = 5
 DEFAULT_OUT = Path("bench/results/planner.json")
 QUICK_OUT = Path("bench/results/planner-quick.json")
-TARGETS = (  # (num_samples, agents, statistic, limit ms)
-    (400, 32, "p50", 5.0),
-    (400, 32, "p99", 10.0),
-    (900, 32, "p50", 10.0),
+TARGETS = (  # (num_samples, agents, variant, statistic, limit ms): issue #19
+    (400, 32, "compiled", "p50", 12.0),
+    (400, 32, "lazy", "p50", 5.0),
+    (900, 32, "compiled", "p50", 25.0),
+    (900, 32, "lazy", "p50", 10.0),
 )
+# variant -> (RISKMAP_KERNELS choice, planner function, selection)
+VARIANTS: dict[str, tuple[str, Callable[..., PlanResult], str]] = {
+    "numpy": ("numpy", plan, "full"),
+    "compiled": ("auto", plan, "full"),
+    "lazy": ("auto", plan_trajectory, "lazy"),
+    "numpy-lazy": ("numpy", plan_trajectory, "lazy"),
+}
+DEFAULT_VARIANTS = ("numpy", "compiled", "lazy")
+BASELINE_EVERY = 5  # the numpy variant runs every 5th round
 
 # --- scene geometry (road frame: +x along the ego's lane, +y to its left), metres, m/s ----------
 EGO_LANE, EGO_SPEED, SPEED_LIMIT = 1, 10.0, 13.9
@@ -627,30 +649,76 @@ def time_calls(fn: Callable[[int], Any], runs: int, warmup: int) -> tuple[list[f
     return times, results
 
 
-def bench_plan(scenes: list[Scene], num_samples: int, runs: int, warmup: int) -> dict[str, Any]:
-    """One row: ``plan`` over ``runs`` calls, cycling through the scenes."""
-
-    def call(i: int) -> Any:
+def bench_plan(
+    scenes: list[Scene],
+    num_samples: int,
+    runs: int,
+    warmup: int,
+    variants: tuple[str, ...],
+    baseline_every: int,
+) -> list[dict[str, Any]]:
+    """One row per variant: ``runs`` rounds cycling through the scenes, each round timing the
+    variants one after the other (``numpy`` variants every ``baseline_every``-th round)."""
+    times: dict[str, list[float]] = {v: [] for v in variants}
+    results: dict[str, list[PlanResult]] = {v: [] for v in variants}
+    mismatches = {v: 0 for v in variants}
+    for i in range(warmup + runs):
         sc = scenes[i % len(scenes)]
-        return plan(sc.ctx, sc.pred, None, num_samples)
+        first: PlanResult | None = None
+        for v in variants:
+            choice, fn, _ = VARIANTS[v]
+            if choice == "numpy" and len(variants) > 1 and i % baseline_every:
+                continue
+            with _kernels.use(choice):
+                if i == warmup:
+                    gc.collect()
+                t0 = time.perf_counter()
+                r = fn(sc.ctx, sc.pred, None, num_samples)
+                dt = (time.perf_counter() - t0) * 1e3
+            if first is None:
+                first = r
+            elif r.selected_index != first.selected_index or not np.array_equal(
+                r.trajectory, first.trajectory
+            ):
+                mismatches[v] += 1
+            if i >= warmup:
+                times[v].append(dt)
+                results[v].append(r)
+    rows = []
+    for v in variants:
+        res = results[v]
+        counts = sorted({r.lattice.count for r in res})
+        stage_p50 = {
+            k: float(np.median([r.timing_ms[k] for r in res]))
+            for k in ("lattice", "measurements", "cost")
+        }
+        evaluated = [
+            r.timing_ms["evaluated"] / r.lattice.count for r in res if "evaluated" in r.timing_ms
+        ]
+        rows.append(
+            {
+                "stage": "plan",
+                "variant": v,
+                "kernels": _kernels_backend(VARIANTS[v][0]),
+                "selection": VARIANTS[v][2],
+                "num_samples": num_samples,
+                "actual_samples": counts[0] if len(counts) == 1 else counts,
+                "agents": scenes[0].ctx.num_agents,
+                "modes": scenes[0].pred.num_modes,
+                "runs": len(times[v]),
+                **summarize(times[v]),
+                "stage_p50_ms": stage_p50,
+                "evaluated_share_p50": float(np.median(evaluated)) if evaluated else 1.0,
+                "fallback_share": float(np.mean([r.status == "fallback" for r in res])),
+                "choice_differs_from_first": mismatches[v],
+            }
+        )
+    return rows
 
-    times, results = time_calls(call, runs, warmup)
-    counts = sorted({r.lattice.count for r in results})
-    stage_p50 = {
-        k: float(np.median([r.timing_ms[k] for r in results]))
-        for k in ("lattice", "measurements", "cost")
-    }
-    return {
-        "stage": "plan",
-        "num_samples": num_samples,
-        "actual_samples": counts[0] if len(counts) == 1 else counts,
-        "agents": scenes[0].ctx.num_agents,
-        "modes": scenes[0].pred.num_modes,
-        "runs": runs,
-        **summarize(times),
-        "stage_p50_ms": stage_p50,
-        "fallback_share": float(np.mean([r.status == "fallback" for r in results])),
-    }
+
+def _kernels_backend(choice: str) -> str:
+    with _kernels.use(choice) as backend:
+        return backend
 
 
 def bench_context(scenes: list[Scene], runs: int, warmup: int) -> dict[str, Any]:
@@ -660,6 +728,9 @@ def bench_context(scenes: list[Scene], runs: int, warmup: int) -> dict[str, Any]
     )
     return {
         "stage": "context",
+        "variant": "-",
+        "kernels": "-",
+        "selection": "-",
         "num_samples": None,
         "actual_samples": None,
         "agents": scenes[0].ctx.num_agents,
@@ -667,7 +738,9 @@ def bench_context(scenes: list[Scene], runs: int, warmup: int) -> dict[str, Any]
         "runs": runs,
         **summarize(times),
         "stage_p50_ms": None,
+        "evaluated_share_p50": None,
         "fallback_share": None,
+        "choice_differs_from_first": None,
     }
 
 
@@ -726,6 +799,8 @@ def machine_info() -> dict[str, Any]:
         "usable_cpus": affinity,
         "python": sys.version.split()[0],
         "numpy": np.__version__,
+        "kernels": _kernels.status(),
+        "load_avg_1_5_15": [round(x, 2) for x in os.getloadavg()],
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
     }
 
@@ -742,6 +817,7 @@ def table(rows: list[dict[str, Any]]) -> str:
     """An aligned text table of the rows."""
     head = (
         "stage",
+        "variant",
         "req",
         "S",
         "agents",
@@ -754,22 +830,28 @@ def table(rows: list[dict[str, Any]]) -> str:
         "lattice",
         "meas.",
         "cost",
+        "eval",
         "fallback",
+        "same",
     )
     lines = []
     for r in rows:
         st = r["stage_p50_ms"] or {}
         fb = r["fallback_share"]
+        ev, diff = r["evaluated_share_p50"], r["choice_differs_from_first"]
         lines.append(
             (
                 r["stage"],
+                r["variant"],
                 "-" if r["num_samples"] is None else str(r["num_samples"]),
                 fmt_samples(r),
                 str(r["agents"]),
                 str(r["runs"]),
                 *(f"{r[k]:.2f}" for k in ("p50_ms", "p90_ms", "p99_ms", "max_ms", "mean_ms")),
                 *(f"{st[k]:.2f}" if k in st else "-" for k in ("lattice", "measurements", "cost")),
+                "-" if ev is None else f"{100 * ev:.0f}%",
                 "-" if fb is None else f"{100 * fb:.0f}%",
+                "-" if diff is None else ("yes" if diff == 0 else f"NO ({diff})"),
             )
         )
     widths = [max(len(h), *(len(line[i]) for line in lines)) for i, h in enumerate(head)]
@@ -781,23 +863,53 @@ def table(rows: list[dict[str, Any]]) -> str:
         )
 
     rule = "-" * len(join(head))
-    note = "times in ms; p50 ... mean: whole plan() call; lattice / meas. / cost: per-stage p50"
+    note = (
+        "times in ms; p50 ... mean: whole plan() call; lattice / meas. / cost: per-stage p50 "
+        "(lazy: meas. without P_col, cost includes the lazy P_col rounds); eval: share of the "
+        "samples whose P_col was integrated; same: the choice equals the first variant's"
+    )
     return "\n".join([join(head), rule, *(join(line) for line in lines), rule, note])
 
 
-def find(rows: list[dict[str, Any]], num_samples: int, agents: int) -> dict[str, Any] | None:
-    """The plan row of one configuration, if it was run."""
+def find(
+    rows: list[dict[str, Any]], num_samples: int, agents: int, variant: str | None = None
+) -> dict[str, Any] | None:
+    """The plan row of one configuration and variant (default: the first variant run)."""
     for r in rows:
-        if r["stage"] == "plan" and r["num_samples"] == num_samples and r["agents"] == agents:
+        same = r["stage"] == "plan" and r["num_samples"] == num_samples and r["agents"] == agents
+        if same and (variant is None or r["variant"] == variant):
             return r
     return None
 
 
-def scaling(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """p50 growth with samples (at 32 agents) and with agents (at 400 samples), as ratios."""
-    by_s = [r for s in SAMPLES if (r := find(rows, s, 32))]
-    by_n = [r for n in AGENTS if (r := find(rows, 400, n))]
-    out: dict[str, Any] = {"samples_at_32_agents": [], "agents_at_400_samples": []}
+def side_by_side(rows: list[dict[str, Any]], variants: tuple[str, ...]) -> list[str]:
+    """p50 of every variant per configuration, with the speed-up over the first variant."""
+    lines = [f"p50 ms side by side ({' / '.join(variants)}; x: speed-up over {variants[0]}):"]
+    for n in AGENTS:
+        for num_samples in SAMPLES:
+            got = [find(rows, num_samples, n, v) for v in variants]
+            if not all(got):
+                continue
+            base = got[0]["p50_ms"]  # type: ignore[index]
+            cells = [
+                f"{r['variant']} {r['p50_ms']:.2f}"  # type: ignore[index]
+                + ("" if i == 0 else f" (x{base / r['p50_ms']:.1f})")  # type: ignore[index]
+                for i, r in enumerate(got)
+            ]
+            lines.append(f"  S={num_samples:<4d} N={n:<3d} " + "  ".join(cells))
+    return lines
+
+
+def scaling(rows: list[dict[str, Any]], variant: str) -> dict[str, Any]:
+    """p50 growth of one variant with samples (at 32 agents) and with agents (at 400 samples),
+    as ratios."""
+    by_s = [r for s in SAMPLES if (r := find(rows, s, 32, variant))]
+    by_n = [r for n in AGENTS if (r := find(rows, 400, n, variant))]
+    out: dict[str, Any] = {
+        "variant": variant,
+        "samples_at_32_agents": [],
+        "agents_at_400_samples": [],
+    }
     for r in by_s:
         s0 = by_s[0]
         out["samples_at_32_agents"].append(
@@ -840,7 +952,9 @@ def scaling_lines(sc: dict[str, Any]) -> list[str]:
         ratios = "; ".join(
             f"S x{r['samples_ratio']:.1f} -> p50 x{r['p50_ratio']:.2f}" for r in s[1:]
         )
-        lines.append(f"p50 vs samples (32 agents): S {counts}, p50 {p50s} ms ({ratios})")
+        lines.append(
+            f"p50 vs samples ({sc['variant']}, 32 agents): S {counts}, p50 {p50s} ms ({ratios})"
+        )
     n = sc["agents_at_400_samples"]
     if len(n) >= 2:
         agents = " -> ".join(str(r["agents"]) for r in n)
@@ -858,14 +972,15 @@ def scaling_lines(sc: dict[str, Any]) -> list[str]:
 def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """PASS / MISS per latency target (never raises)."""
     out = []
-    for num_samples, agents, stat, limit in TARGETS:
-        r = find(rows, num_samples, agents)
+    for num_samples, agents, variant, stat, limit in TARGETS:
+        r = find(rows, num_samples, agents, variant)
         value = None if r is None else r[f"{stat}_ms"]
         verdict = "n/a" if value is None else ("PASS" if value <= limit else "MISS")
         out.append(
             {
                 "num_samples": num_samples,
                 "agents": agents,
+                "variant": variant,
                 "statistic": stat,
                 "limit_ms": limit,
                 "value_ms": value,
@@ -881,7 +996,7 @@ def target_lines(targets: list[dict[str, Any]]) -> list[str]:
     for t in targets:
         v = "-" if t["value_ms"] is None else f"{t['value_ms']:.2f} ms"
         lines.append(
-            f"target {t['num_samples']} samples / {t['agents']} agents: "
+            f"target {t['num_samples']} samples / {t['agents']} agents, {t['variant']}: "
             f"{t['statistic']} {v} <= {t['limit_ms']:g} ms  {t['verdict']}"
         )
     return lines
@@ -903,6 +1018,21 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="scene seed (0)")
     p.add_argument("--scenes", type=int, default=SCENES_PER_CONFIG, help="scenes per row (5)")
     p.add_argument("--warmup", type=int, default=WARMUP, help="untimed runs per row (5)")
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        choices=list(VARIANTS),
+        default=list(DEFAULT_VARIANTS),
+        help="variants timed side by side, the first is the reference (numpy compiled lazy)",
+    )
+    p.add_argument(
+        "--baseline-every",
+        type=int,
+        default=BASELINE_EVERY,
+        help="numpy variants run every N-th round only (5)",
+    )
+    p.add_argument("--samples", type=int, nargs="+", default=list(SAMPLES), help="(100 400 900)")
+    p.add_argument("--agents", type=int, nargs="+", default=list(AGENTS), help="(0 8 32 64)")
     return p.parse_args(argv)
 
 
@@ -913,10 +1043,12 @@ def main(argv: list[str] | None = None) -> int:
     threads = thread_report()
     print(thread_line(threads))
     rows: list[dict[str, Any]] = []
+    start_load = [round(x, 2) for x in os.getloadavg()]
     ctx_row: dict[str, Any] | None = None
     scenes_info = []
     started = time.perf_counter()
-    for n in AGENTS:
+    variants = tuple(args.variants)
+    for n in args.agents:
         scenes = build_scenes(args.seed, n, args.scenes)
         scenes_info.append(
             {
@@ -927,11 +1059,13 @@ def main(argv: list[str] | None = None) -> int:
                 ],
             }
         )
-        for num_samples in SAMPLES:
+        for num_samples in args.samples:
             t0 = time.perf_counter()
-            rows.append(bench_plan(scenes, num_samples, runs, args.warmup))
+            rows += bench_plan(
+                scenes, num_samples, runs, args.warmup, variants, args.baseline_every
+            )
             print(
-                f"  plan  S={num_samples:<4d} N={n:<3d} {runs} runs in "
+                f"  plan  S={num_samples:<4d} N={n:<3d} {runs} rounds of {'/'.join(variants)} in "
                 f"{time.perf_counter() - t0:.1f} s",
                 file=sys.stderr,
             )
@@ -939,30 +1073,38 @@ def main(argv: list[str] | None = None) -> int:
             ctx_row = bench_context(scenes, runs, args.warmup)
     if ctx_row is not None:
         rows.append(ctx_row)
-    sc = scaling(rows)
+    sc = scaling(rows, "compiled" if "compiled" in variants else variants[0])
     targets = check_targets(rows)
+    machine = machine_info()
     print(table(rows))
-    for line in [*scaling_lines(sc), *target_lines(targets)]:
+    for line in [*side_by_side(rows, variants), *scaling_lines(sc), *target_lines(targets)]:
         print(line)
+    print(
+        f"machine: {machine['processor']}, {machine['usable_cpus']} usable CPUs; kernels "
+        f"{machine['kernels']['backend']}; load average (1/5/15 min) at start "
+        f"{start_load} and end {machine['load_avg_1_5_15']}"
+    )
     if args.quick:
         print(f"(--quick: {runs} runs per row, the tail percentiles are rough)")
     doc = {
-        "benchmark": "riskmap.planner.plan",
-        "machine": machine_info(),
+        "benchmark": "riskmap.planner.plan / plan_trajectory, variants side by side",
+        "machine": {**machine, "load_avg_at_start": start_load},
         "settings": {
             "runs": runs,
             "warmup": args.warmup,
             "quick": args.quick,
             "seed": args.seed,
             "scenes_per_config": args.scenes,
-            "samples": list(SAMPLES),
-            "agents": list(AGENTS),
+            "samples": list(args.samples),
+            "agents": list(args.agents),
+            "variants": {v: list(VARIANTS[v][::2]) for v in variants},
+            "baseline_every": args.baseline_every,
             "modes": len(MODE_PROBS),
             "mode_names": list(MODE_NAMES),
             "mode_probs": MODE_PROBS.tolist(),
             "threads": threads,
             "gc": "enabled; collected before each row's timed loop",
-            "timed": "plan(ctx, prediction, None, num_samples); context row: "
+            "timed": "plan / plan_trajectory(ctx, prediction, None, num_samples); context row: "
             "DrivingContext.from_request(doc) (validation + context building)",
             "scenes": scenes_info,
         },

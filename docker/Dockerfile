@@ -8,11 +8,21 @@
 # Configuration: RISKMAP_* environment variables (service/settings.py, docs/deploy.md).
 
 # ---- builder: the wheel of the project and a venv with the serve extra ----------------------
+# The wheel holds the compiled planner kernels (riskmap/_kernels_c.c, setup.py): the builder has
+# a C compiler, the runtime stage has none and needs none (the .so links only libc / libm).
 FROM python:3.11-slim AS builder
 
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_ROOT_USER_ACTION=ignore
+
+# gcc for the kernels; the Python headers come with the official image (a Debian-Python base
+# needs python3-dev for them)
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends gcc libc6-dev \
+ && (python -c "import sysconfig, os, sys; sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()['include'], 'Python.h')))" \
+     || apt-get install -y --no-install-recommends python3-dev) \
+ && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /src
 
@@ -28,6 +38,7 @@ RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['p
 COPY . .
 RUN pip wheel --no-deps --wheel-dir /wheels . \
  && /opt/venv/bin/pip install --no-deps /wheels/riskmap-*.whl \
+ && /opt/venv/bin/python -c "import sys; sys.path.remove(''); from riskmap import _kernels as k; s = k.status(); print('kernels:', s); sys.exit(0 if s['extension'] == 'loaded' else 'the wheel has no compiled kernels')" \
  && /opt/venv/bin/python -m pip uninstall -q -y pip setuptools
 # Strip what a server never needs: the dependencies' test suites and numpy's C headers. The
 # bytecode pip compiled is kept: with a read-only root filesystem nothing is cached at run time.

@@ -28,7 +28,7 @@
 
 /* bumped whenever a kernel's arguments or results change; riskmap/_kernels.py refuses a build
  * whose version differs from the one it expects (a stale in-place build after a pull) */
-#define KERNELS_VERSION 4
+#define KERNELS_VERSION 6
 
 /* constants of riskmap/measurements.py (checked against it by riskmap/_kernels.py) */
 #define PRUNE_Z 3.3
@@ -325,7 +325,7 @@ typedef struct {
     Py_ssize_t K;
     const double *mode_rows; /* (10, N * M * T) */
     Py_ssize_t nmt;
-    const double *point_rows; /* (4, S * T) */
+    const double *points; /* (3, S * T): x, y, heading of every sample point */
     Py_ssize_t st;
     const uint8_t *mode_ok; /* (N, M) */
     const float *table;
@@ -364,10 +364,9 @@ static void flush(pair_batch *pb, triple_list *tl, const pcol_args *a) {
 /* one (sample point, agent mode) pair: frame change, prune, octagon, Cholesky; appends the pair
  * to the batch when it is kept (measurements._add_log_free, operation for operation) */
 static inline void push_pair(pair_batch *pb, int trip, const double *mr, Py_ssize_t nmt,
-                             Py_ssize_t col, const double *pr, Py_ssize_t st, Py_ssize_t g,
-                             double ego_a, double ego_b) {
-    double cos_psi = pr[2 * st + g], sin_psi = pr[3 * st + g];
-    double dx = mr[col] - pr[g], dy = mr[nmt + col] - pr[st + g];
+                             Py_ssize_t col, double px, double py, double cos_psi,
+                             double sin_psi, double ego_a, double ego_b) {
+    double dx = mr[col] - px, dy = mr[nmt + col] - py;
     double mx = cos_psi * dx + sin_psi * dy;
     double my = -sin_psi * dx + cos_psi * dy;
     double vxx = mr[2 * nmt + col], vyy = mr[3 * nmt + col], vxy = mr[4 * nmt + col];
@@ -411,12 +410,14 @@ static inline void push_pair(pair_batch *pb, int trip, const double *mr, Py_ssiz
     pb->n = i + 1;
 }
 
-static void pcol_run(const pcol_args *a, pair_batch *pb, triple_list *tl) {
-    const Py_ssize_t T = a->T, M = a->M;
+static void pcol_run(const pcol_args *a, pair_batch *pb, triple_list *tl, double *trig,
+                     uint8_t *have) {
+    const Py_ssize_t T = a->T, M = a->M, st = a->st;
     pb->n = 0;
     tl->n = 0;
     for (Py_ssize_t r = 0; r < a->n_rows; r++) {
         int64_t s = a->rows[r];
+        memset(have, 0, (size_t)T); /* cos / sin of the row's headings, once each, on demand */
         for (Py_ssize_t k = 0; k < a->K; k++) {
             int64_t t = a->t_i[k], n = a->n_i[k];
             Py_ssize_t g = (Py_ssize_t)(s * T + t);
@@ -424,11 +425,17 @@ static void pcol_run(const pcol_args *a, pair_batch *pb, triple_list *tl) {
             if (!(gx * gx + gy * gy < a->gate2[k])) continue;
             int trip = tl->n;
             int before = pb->n;
+            if (!have[t]) {
+                trig[2 * t] = cos(a->points[2 * st + g]);
+                trig[2 * t + 1] = sin(a->points[2 * st + g]);
+                have[t] = 1;
+            }
+            double px = a->points[g], py = a->points[st + g];
             for (Py_ssize_t m = 0; m < M; m++) {
                 if (!a->mode_ok[n * M + m]) continue;
                 Py_ssize_t col = (Py_ssize_t)((n * M + m) * T + t);
-                push_pair(pb, trip, a->mode_rows, a->nmt, col, a->point_rows, a->st, g,
-                          a->ego_a, a->ego_b);
+                push_pair(pb, trip, a->mode_rows, a->nmt, col, px, py, trig[2 * t],
+                          trig[2 * t + 1], a->ego_a, a->ego_b);
             }
             if (pb->n > before) {
                 tl->g[trip] = g;
@@ -453,7 +460,7 @@ static PyObject *collision_log_free(PyObject *self, PyObject *args) {
     static const char kinds[13] = {'q', 'f', 'f', 'q', 'q', 'f', 'f', 'f', 'd', 'd', 'b', 'f', 'd'};
     static const char *names[13] = {"rows",   "px",         "py",        "n_i",     "t_i",
                                     "cx",     "cy",         "gate2",     "mode_rows",
-                                    "point_rows", "mode_ok", "table",     "log_free"};
+                                    "points", "mode_ok", "table",     "log_free"};
     rk_buf b[13];
     memset(b, 0, sizeof(b));
     for (int i = 0; i < 13; i++)
@@ -474,8 +481,8 @@ static PyObject *collision_log_free(PyObject *self, PyObject *args) {
     a.K = rk_len(&b[3]);
     a.mode_rows = b[8].view.buf;
     a.nmt = rk_len(&b[8]) / 10;
-    a.point_rows = b[9].view.buf;
-    a.st = rk_len(&b[9]) / 4;
+    a.points = b[9].view.buf;
+    a.st = rk_len(&b[9]) / 3;
     a.mode_ok = b[10].view.buf;
     a.table = b[11].view.buf;
     a.log_free = b[12].view.buf;
@@ -488,7 +495,7 @@ static PyObject *collision_log_free(PyObject *self, PyObject *args) {
     Py_ssize_t n_agents = M > 0 ? rk_len(&b[10]) / M : 0;
     if (T <= 0 || M <= 0 || M > BATCH / 2) bad = "T and M must be positive (M <= 256)";
     else if (rk_len(&b[1]) != a.st || rk_len(&b[2]) != a.st || rk_len(&b[12]) != a.st)
-        bad = "px, py and log_free must have S * T entries (point_rows (4, S * T))";
+        bad = "px, py and log_free must have S * T entries (points (3, S * T))";
     else if (rk_len(&b[4]) != a.K || rk_len(&b[5]) != a.K || rk_len(&b[6]) != a.K ||
              rk_len(&b[7]) != a.K)
         bad = "n_i, t_i, cx, cy and gate2 must have the same length";
@@ -508,15 +515,21 @@ static PyObject *collision_log_free(PyObject *self, PyObject *args) {
     }
     pair_batch *pb = PyMem_RawMalloc(sizeof(pair_batch));
     triple_list *tl = PyMem_RawMalloc(sizeof(triple_list));
-    if (!pb || !tl) {
+    double *trig = PyMem_RawMalloc(sizeof(double) * 2 * (size_t)T);
+    uint8_t *have = PyMem_RawMalloc((size_t)T);
+    if (!pb || !tl || !trig || !have) {
         PyMem_RawFree(pb);
         PyMem_RawFree(tl);
+        PyMem_RawFree(trig);
+        PyMem_RawFree(have);
         rk_release(b, 13);
         return PyErr_NoMemory();
     }
-    Py_BEGIN_ALLOW_THREADS pcol_run(&a, pb, tl);
+    Py_BEGIN_ALLOW_THREADS pcol_run(&a, pb, tl, trig, have);
     Py_END_ALLOW_THREADS PyMem_RawFree(pb);
     PyMem_RawFree(tl);
+    PyMem_RawFree(trig);
+    PyMem_RawFree(have);
     rk_release(b, 13);
     Py_RETURN_NONE;
 }
@@ -734,6 +747,127 @@ static PyObject *obstacle_distance_rows(PyObject *self, PyObject *args) {
 }
 
 /* ------------------------------------------------------------------------------------------ */
+/* lattice: Frenet -> Cartesian states and the kinematic limits (lattice._cartesian and the rest  */
+/* of sample_lattice after the profiles)                                                        */
+/* ------------------------------------------------------------------------------------------ */
+/* numpy's float remainder (npy_divmod): the result takes the divisor's sign */
+static inline double np_remainder(double a, double b) {
+    double mod = fmod(a, b);
+    if (!b) return mod;
+    if (mod) {
+        if ((b < 0) != (mod < 0)) mod += b;
+    } else {
+        mod = copysign(0.0, b);
+    }
+    return mod;
+}
+
+static inline double max_nan(double a, double b) { /* np.maximum / np.max: NaN wins */
+    if (a != a) return a;
+    if (b != b) return b;
+    return a > b ? a : b;
+}
+
+static PyObject *lattice_states(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o[10];
+    Py_ssize_t R, n_d, n_long, m;
+    double yaw0, max_curv, max_accel, min_accel, max_lat, max_dev, dt;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOnnnnddddddd", &o[0], &o[1], &o[2], &o[3], &o[4],
+                          &o[5], &o[6], &o[7], &o[8], &o[9], &R, &n_d, &n_long, &m, &yaw0,
+                          &max_curv, &max_accel, &min_accel, &max_lat, &max_dev, &dt))
+        return NULL;
+    static const char *names[10] = {"ref_state", "lon_prof", "lat_prof", "xy",   "yaw",
+                                    "v",         "a",        "curvature", "jerk", "excess"};
+    rk_buf b[10];
+    memset(b, 0, sizeof(b));
+    for (int i = 0; i < 10; i++)
+        if (rk_get(o[i], &b[i], 'd', i >= 3, names[i]) != 0) {
+            rk_release(b, 10);
+            return NULL;
+        }
+    Py_ssize_t cnt = R * n_d * n_long, L = R * n_long * m;
+    const char *bad = NULL;
+    if (R < 1 || n_d < 1 || n_long < 1 || m < 2 || m > 4096) bad = "bad lattice sizes";
+    else if (rk_len(&b[0]) != 4 * L || rk_len(&b[1]) != 3 * L || rk_len(&b[2]) != 3 * n_d * L)
+        bad = "ref_state (4, R, n_long, m), lon_prof (3, R, n_long, m) and lat_prof (3, R, n_d, "
+              "n_long, m) do not match the sizes";
+    else if (rk_len(&b[3]) != 2 * cnt * m || rk_len(&b[4]) != cnt * m || rk_len(&b[5]) != cnt * m ||
+             rk_len(&b[6]) != cnt * m || rk_len(&b[7]) != cnt * m || rk_len(&b[8]) != cnt * m ||
+             rk_len(&b[9]) != cnt)
+        bad = "the outputs must be (count, m, 2), (count, m) and (count,)";
+    if (bad) {
+        rk_release(b, 10);
+        PyErr_SetString(PyExc_ValueError, bad);
+        return NULL;
+    }
+    const double *ref = b[0].view.buf, *lon = b[1].view.buf, *lat = b[2].view.buf;
+    double *xy = b[3].view.buf, *yaw = b[4].view.buf, *vv = b[5].view.buf, *aa = b[6].view.buf;
+    double *cv = b[7].view.buf, *jerk = b[8].view.buf, *excess = b[9].view.buf;
+    const double *x_r = ref, *y_r = ref + L, *th = ref + 2 * L, *kr = ref + 3 * L;
+    const double *s_d = lon + L, *s_dd = lon + 2 * L;
+    const Py_ssize_t DL = n_d * L;
+    const double *d = lat, *d_d = lat + DL, *d_dd = lat + 2 * DL;
+    Py_BEGIN_ALLOW_THREADS
+    double raw[4096], cos_th[4096], sin_th[4096];
+    for (Py_ssize_t r = 0; r < R; r++)
+        for (Py_ssize_t j = 0; j < n_long; j++) {
+            Py_ssize_t q = (r * n_long + j) * m; /* the line's / longitudinal profile's rows */
+            for (Py_ssize_t t = 0; t < m; t++) { /* shared by the n_d lateral profiles */
+                cos_th[t] = cos(th[q + t]);
+                sin_th[t] = sin(th[q + t]);
+            }
+            for (Py_ssize_t i = 0; i < n_d; i++) {
+                Py_ssize_t smp = (r * n_d + i) * n_long + j; /* the sample */
+                Py_ssize_t p = smp * m;                     /* its lateral rows */
+                double *o_xy = xy + 2 * p, *o_yaw = yaw + p, *o_v = vv + p;
+                double *o_a = aa + p, *o_k = cv + p, *o_j = jerk + p;
+                Py_ssize_t last = 0;
+                double worst = 0.0;
+                int dir_ok = 1;
+                for (Py_ssize_t t = 0; t < m; t++) {
+                    double c = cos_th[t], sn = sin_th[t];
+                    double dv = d[p + t], k = kr[q + t], sd = s_d[q + t];
+                    o_xy[2 * t] = x_r[q + t] - dv * sn;
+                    o_xy[2 * t + 1] = y_r[q + t] + dv * c;
+                    double one = 1.0 - k * dv;
+                    double vt = sd * one, vn = d_d[p + t];
+                    double at = s_dd[q + t] * one - 2 * k * sd * vn;
+                    double an = d_dd[p + t] + k * (sd * sd) * one;
+                    double v = hypot(vt, vn);
+                    int mv = v > 1e-3;
+                    raw[t] = mv ? th[q + t] + atan2(vn, vt) : yaw0;
+                    if (mv && t > last) last = t;
+                    o_yaw[t] = raw[last];
+                    double safe_v = mv ? v : 1.0;
+                    o_v[t] = v;
+                    o_a[t] = mv ? (vt * at + vn * an) / safe_v : at;
+                    o_k[t] = mv ? (vt * an - vn * at) / pow(safe_v, 3.0) : 0.0;
+                    if (t == 0) continue;
+                    /* the largest relative excess over the limits (curvature where v > 1) */
+                    double curv_abs = fabs(o_k[t]);
+                    double e = v > 1.0 ? curv_abs / max_curv : 0.0;
+                    e = max_nan(e, o_a[t] / max_accel);
+                    e = max_nan(e, o_a[t] / min_accel);
+                    e = max_nan(e, v * v * curv_abs / max_lat);
+                    worst = t == 1 ? e : max_nan(worst, e);
+                    /* no reversing, no heading off the line's by more than max_dev */
+                    dir_ok = dir_ok && sd >= -0.2;
+                    if (dir_ok && !(v < 0.01)) {
+                        double dev = np_remainder(o_yaw[t] - th[q + t] + M_PI, 2.0 * M_PI) - M_PI;
+                        dir_ok = fabs(dev) <= max_dev;
+                    }
+                }
+                for (Py_ssize_t t = 1; t < m; t++) o_j[t] = (o_a[t] - o_a[t - 1]) / dt;
+                o_j[0] = o_j[1];
+                excess[smp] = dir_ok ? worst - 1.0 : INFINITY;
+            }
+        }
+    Py_END_ALLOW_THREADS rk_release(b, 10);
+    Py_RETURN_NONE;
+}
+
+/* ------------------------------------------------------------------------------------------ */
 /* module                                                                                      */
 /* ------------------------------------------------------------------------------------------ */
 static PyObject *cpu_features(PyObject *self, PyObject *noargs) {
@@ -752,7 +886,7 @@ static PyObject *cpu_features(PyObject *self, PyObject *noargs) {
 
 static PyMethodDef methods[] = {
     {"collision_log_free", collision_log_free, METH_VARARGS,
-     "collision_log_free(rows, px, py, n_i, t_i, cx, cy, gate2, mode_rows, point_rows, mode_ok, "
+     "collision_log_free(rows, px, py, n_i, t_i, cx, cy, gate2, mode_rows, points, mode_ok, "
      "table, log_free, ego_a, ego_b, T, M, simd): add log(1 - P_agent) of every gated (sample, "
      "step, agent) triple of the given sample rows to log_free, in place."},
     {"reference_distance_line", reference_distance_line, METH_VARARGS,
@@ -761,6 +895,10 @@ static PyMethodDef methods[] = {
     {"obstacle_distance_rows", obstacle_distance_rows, METH_VARARGS,
      "obstacle_distance_rows(rows, px, py, xy, yaw, reach, circle_reach, centre, polys, offsets, "
      "out, T, radius, d_max): out = min(out, footprint-to-obstacle distances) in place."},
+    {"lattice_states", lattice_states, METH_VARARGS,
+     "lattice_states(ref_state, lon_prof, lat_prof, xy, yaw, v, a, curvature, jerk, excess, R, "
+     "n_d, n_long, m, yaw0, max_curv, max_accel, min_accel, max_lat, max_heading_dev, dt): "
+     "the lattice's Cartesian states and limit excess, written into the outputs."},
     {"cpu_features", cpu_features, METH_NOARGS,
      "cpu_features() -> {'compiled_avx2', 'avx2', 'fma'}: what this build and this CPU offer."},
     {NULL, NULL, 0, NULL}};

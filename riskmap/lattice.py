@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from riskmap import _kernels
 from riskmap.context import DrivingContext
 from riskmap.contract import DT, TRAJECTORY_STEPS
 from riskmap.geometry.polyline import ReferenceLine
@@ -337,6 +338,22 @@ def sample_lattice(
     # all pairs (line r, lateral i, longitudinal j): (R, n_d, n_long, 31), flattened to
     # (R * n_d * n_long, 31) in the documented sample order
     count = R * n_d * n_long
+    shape = (R, n_d, n_long, m)
+    dd = lat_prof[0].reshape(-1, m)
+    ss = np.broadcast_to(lon_prof[0][:, None], shape).reshape(-1, m)
+    ext = _kernels.compiled()
+    if ext is not None:  # the same operations in one pass (riskmap/_kernels_c.c)
+        xy, jerk = np.empty((count, m, 2)), np.empty((count, m))
+        yaw, v, a, curv = (np.empty((count, m)) for _ in range(4))
+        excess = np.empty(count)
+        ext.lattice_states(
+            ref_state, lon_prof, lat_prof, xy, yaw, v, a, curv, jerk, excess, R, n_d, n_long,
+            m, 0.0, max_curv, cfg.max_accel, cfg.min_accel, max_lat, cfg.max_heading_dev, DT,
+        )  # fmt: skip
+        return Lattice(
+            xy=xy, yaw=yaw, v=v, a=a, curvature=curv, jerk=jerk, s=ss, d=dd,
+            **_sample_labels(R, n_d, n_long, offs_all, v_end, stop_time, excess),
+        )  # fmt: skip
     x_r, y_r, th, kr = (x[:, None] for x in ref_state)
     xy, yaw, v, a, curv = (
         x.reshape(count, m, *x.shape[4:])
@@ -344,9 +361,6 @@ def sample_lattice(
             x_r, y_r, th, kr, lon_prof[1][:, None], lon_prof[2][:, None], *lat_prof, 0.0
         )
     )
-    shape = (R, n_d, n_long, m)
-    dd = lat_prof[0].reshape(-1, m)
-    ss = np.broadcast_to(lon_prof[0][:, None], shape).reshape(-1, m)
     ss_d = np.broadcast_to(lon_prof[1][:, None], shape).reshape(-1, m)
     th_all = np.broadcast_to(th, shape).reshape(-1, m)
     jerk = np.empty_like(a)
@@ -375,22 +389,32 @@ def sample_lattice(
     )
     excess = np.where(direction_ok, excess, np.inf)  # reversing / crabbing: never
     return Lattice(
-        xy=xy,
-        yaw=yaw,
-        v=v,
-        a=a,
-        curvature=curv,
-        jerk=jerk,
-        s=ss,
-        d=dd,
-        route_index=np.repeat(np.arange(R, dtype=np.int64), n_d * n_long),
-        d_end=np.repeat(offs_all.reshape(-1), n_long),
-        v_end=np.tile(v_end, R * n_d),
-        stop_time=np.tile(stop_time, R * n_d),
-        feasible=excess <= 0.0,
-        excess=excess,
-        grid=(n_d, n_long),
-    )
+        xy=xy, yaw=yaw, v=v, a=a, curvature=curv, jerk=jerk, s=ss, d=dd,
+        **_sample_labels(R, n_d, n_long, offs_all, v_end, stop_time, excess),
+    )  # fmt: skip
+
+
+def _sample_labels(
+    R: int,
+    n_d: int,
+    n_long: int,
+    offs: NDArrayF64,
+    v_end: NDArrayF64,
+    stop_time: NDArrayF64,
+    excess: NDArrayF64,
+) -> dict[str, object]:
+    """The per-sample fields of :class:`Lattice` besides the states: line, end offset (from
+    ``offs`` (R, n_d)), end speed, stop time (``v_end``, ``stop_time`` (n_long,)), feasibility
+    and excess (S,), and the grid."""
+    return {
+        "route_index": np.repeat(np.arange(R, dtype=np.int64), n_d * n_long),
+        "d_end": np.repeat(offs.reshape(-1), n_long),
+        "v_end": np.tile(v_end, R * n_d),
+        "stop_time": np.tile(stop_time, R * n_d),
+        "feasible": excess <= 0.0,
+        "excess": excess,
+        "grid": (n_d, n_long),
+    }
 
 
 def trajectory_lattice(ctx: DrivingContext, future: NDArrayF64) -> Lattice:

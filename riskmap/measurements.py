@@ -490,7 +490,9 @@ class CollisionSetup:
         c: (K, 2) float32 their mixture centres, m; gate2: (K,) float32 squared gate radii.
         mode_rows: (10, N * M * T) per (agent, mode, step): mean x, y, covariance xx, yy, xy,
             heading cos, sin, half extents, mode probability (ego frame at t = 0, m, rad).
-        point_rows: (4, S * T) per sample point: x, y, heading cos, sin.
+        points: (3, S * T) per sample point: x, y (m), heading (rad); ``point_rows`` (4, S * T)
+            adds the heading's cos and sin in place of the heading (numpy path; the compiled
+            kernel takes them point by point, only where a pair passes the gate).
         px, py: (S * T,) float32 sample positions (the gate's precision).
         mode_ok: (N, M) the modes worth integrating; ego_half: (half length, half width), m.
     """
@@ -503,7 +505,7 @@ class CollisionSetup:
     c: NDArrayF32
     gate2: NDArrayF32
     mode_rows: NDArrayF64
-    point_rows: NDArrayF64
+    points: NDArrayF64
     px: NDArrayF32
     py: NDArrayF32
     mode_ok: NDArrayBool
@@ -518,7 +520,7 @@ class CollisionSetup:
             np.ascontiguousarray(self.c[:, 1]),
             np.ascontiguousarray(self.gate2),
             self.mode_rows,
-            np.ascontiguousarray(self.point_rows),
+            np.ascontiguousarray(self.points),
             np.ascontiguousarray(self.mode_ok, dtype=np.uint8),
             np.ascontiguousarray(wedge_table()),
         )
@@ -543,8 +545,10 @@ class CollisionSetup:
             -1
         )
         gate = reach_geom[:, None] + spread.max(axis=1)  # (N, T)
-        # coarse test against the bounding box of all samples at each step
-        lo, hi = xy[box].min(axis=0), xy[box].max(axis=0)  # (T, 2)
+        # coarse test against the bounding box of all samples at each step (T, 2)
+        where = np.asarray(box, dtype=bool)[:, None, None]
+        lo = np.min(xy, axis=0, where=where, initial=np.inf)
+        hi = np.max(xy, axis=0, where=where, initial=-np.inf)
         near_box = np.all(
             (centre > lo[None] - gate[..., None]) & (centre < hi[None] + gate[..., None]), axis=-1
         )  # (N, T)
@@ -571,8 +575,6 @@ class CollisionSetup:
                 np.broadcast_to(pred.probs[..., None], shape),
             ),
         ).reshape(-1, N * M * T)
-        # per (sample, step): position and heading cos / sin
-        point_rows = np.stack((xy[..., 0], xy[..., 1], np.cos(yaw), np.sin(yaw))).reshape(4, S * T)
         return cls(
             S=S,
             T=T,
@@ -582,12 +584,18 @@ class CollisionSetup:
             c=centre[n_i, t_i].astype(np.float32),
             gate2=(gate[n_i, t_i] ** 2).astype(np.float32),
             mode_rows=np.ascontiguousarray(mode_rows, dtype=np.float64),
-            point_rows=point_rows,
+            points=np.stack((xy[..., 0], xy[..., 1], yaw)).reshape(3, S * T),
             px=np.ascontiguousarray(xy[..., 0], dtype=np.float32).reshape(-1),
             py=np.ascontiguousarray(xy[..., 1], dtype=np.float32).reshape(-1),
             mode_ok=pred.probs > 1e-4,
             ego_half=ego_half,
         )
+
+    @functools.cached_property
+    def point_rows(self) -> NDArrayF64:
+        """(4, S * T) per sample point: x, y, heading cos, sin (the numpy path's rows)."""
+        x, y, yaw = self.points
+        return np.stack((x, y, np.cos(yaw), np.sin(yaw)))
 
     def log_free(self, rows: NDArrayInt) -> NDArrayF64:
         """Sum over agents of log(1 - P_agent) (S * T,) at the points of samples ``rows`` (R,)

@@ -247,7 +247,8 @@ def plan(
     )
 
 
-LAZY_FIRST_BATCH = 16  # samples integrated in the lazy selection's first round (then doubling)
+LAZY_FIRST_BATCH = 16  # samples integrated in the lazy selection's first round
+LAZY_GROWTH = 1.5  # each later round integrates this many times as many
 
 
 def plan_trajectory(
@@ -264,13 +265,18 @@ def plan_trajectory(
     (w_col >= 0, P_col >= 0, and rounding is monotone), and P_col = 0 passes the collision
     constraint, so the samples that pass every other hard constraint are visited by that bound
     (lowest first, ties by index), P_col is integrated for rounds of them (``LAZY_FIRST_BATCH``
-    samples, then doubling), and the search stops once the best valid cost is below the next
-    bound: no sample left can reach it. A sample's P_col and cost do not depend on which other
-    samples are evaluated, so the choice is argmin's in :func:`plan`. Where no evaluated sample
-    is valid, or a weight w_col is negative, :func:`plan` answers (its fallbacks need every
-    sample measured). In the result only the evaluated samples (``valid``, and the rows of
-    ``measurements.p_col`` and ``costs``) carry full values; the others keep their bound and
-    P_col 0, and ``exclusions`` counts among the evaluated ones for the collision reason.
+    samples, then ``LAZY_GROWTH`` times more each round), and the search stops once the best
+    valid cost is below the next bound: no sample left can reach it. During the rounds a cost
+    is estimated as its bound plus the mean weighted P_col, with a margin for rounding (1e-9 of
+    the magnitudes summed); the evaluated samples' exact costs (:func:`evaluate_cost`) and
+    :func:`hard_constraints` then pick the sample, and prove the stop (the best of them must
+    cost less than the estimate that stopped the search). A sample's P_col and cost do not
+    depend on which other samples are evaluated, so the choice is argmin's in :func:`plan`.
+    Where no evaluated sample is valid (or the proof fails), or a weight w_col is negative,
+    :func:`plan` answers (its fallbacks need every sample measured). In the result only the
+    evaluated samples (``valid``, and the rows of ``measurements.p_col`` and ``costs``) carry
+    full values; the others keep their bound and P_col 0, and ``exclusions`` counts among the
+    evaluated ones for the collision reason.
     """
     pred = prediction if prediction is not None else constant_velocity(ctx)
     params = params or default_params()
@@ -289,25 +295,36 @@ def plan_trajectory(
     cand = np.flatnonzero(valid & np.isfinite(bound))
     order = cand[np.argsort(bound[cand], kind="stable")]
     setup = CollisionSetup.build(ctx, pred, lat, lat.feasible)  # measure()'s pre-gate box
+    w_col = params.per_step()[2]
+    # the rounds estimate a sample's cost as bound + mean(w_col P_col); evaluated in another
+    # order it is off by rounding only, far below 1e-9 of the magnitudes summed
+    scale = np.abs(costs.channel_risk).sum(axis=-1).mean(axis=1) + np.abs(costs.smooth)
+    scale += np.abs(costs.speed)
     evaluated = np.zeros(lat.count, dtype=bool)
-    best, best_cost, pos, size = -1, np.inf, 0, LAZY_FIRST_BATCH
-    while pos < len(order) and not (best >= 0 and best_cost < bound[order[pos]]):
+    best_hi, pos, size = np.inf, 0, LAZY_FIRST_BATCH  # best_hi: above the best valid cost
+    while pos < len(order) and not best_hi < bound[order[pos]]:
         rows = np.sort(order[pos : pos + size])
-        pos, size = pos + len(rows), 2 * size
+        pos, size = pos + len(rows), int(LAZY_GROWTH * size)
         evaluated[rows] = True
         if setup is not None:
             m.p_col[rows] = -np.expm1(setup.log_free(rows).reshape(m.p_col.shape)[rows])
-        part = evaluate_cost(m.take(rows), params, v_target[rows])
-        for name in costs.__dataclass_fields__:
-            getattr(costs, name)[rows] = getattr(part, name)
-        ok = hard_constraints(lat, m)[0][rows] & np.isfinite(part.cost)
+        col = (w_col * m.p_col[rows]).mean(axis=1)
+        high = bound[rows] + col + 1e-9 * (scale[rows] + np.abs(col))
+        # the collision constraint as hard_constraints has it; the check after the loop is the
+        # proof, so a rule changed there costs rounds here, never the exact choice
+        ok = ~np.any(m.p_col[rows] > P_COL_MAX, axis=1) & np.isfinite(high)
         if np.any(ok):
-            k = int(np.argmin(np.where(ok, part.cost, np.inf)))  # lowest index among ties
-            if part.cost[k] < best_cost or (part.cost[k] == best_cost and rows[k] < best):
-                best, best_cost = int(rows[k]), float(part.cost[k])
-    if best < 0:
-        return plan(ctx, pred, params, num_samples, lattice_config)
+            best_hi = min(best_hi, float(high[ok].min()))
+    # the exact costs of the evaluated samples; no other sample can cost less than best_hi
+    rows = np.flatnonzero(evaluated)
+    part = evaluate_cost(m.take(rows), params, v_target[rows])
+    for name in costs.__dataclass_fields__:
+        getattr(costs, name)[rows] = getattr(part, name)
     valid, exclusions = hard_constraints(lat, m)
+    ok = valid[rows] & np.isfinite(part.cost)
+    if not np.any(ok) or not part.cost[ok].min() < best_hi:  # no valid sample: plan's fallbacks
+        return plan(ctx, pred, params, num_samples, lattice_config)
+    best = int(rows[np.argmin(np.where(ok, part.cost, np.inf))])  # lowest index among ties
     traj = np.column_stack(
         (T_GRID[1:], lat.xy[best, 1:], lat.yaw[best, 1:], lat.v[best, 1:], lat.a[best, 1:])
     )

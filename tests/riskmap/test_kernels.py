@@ -199,6 +199,31 @@ def test_av2_frames_match_numpy_and_plan_the_same(ext: ModuleType, av2_scenario_
             np.testing.assert_array_equal(got.trajectory, want.trajectory)
 
 
+def test_the_lattice_is_identical(ext: ModuleType, av2_scenario_dir: Path) -> None:
+    """The compiled lattice states equal numpy's bit for bit (lattice.py promises it), on the
+    bench scenes, AV2 frames and random roads (stopped, slow and fast egos, 1-3 lines)."""
+    bench = bench_module()
+    ctxs = [sc.ctx for sc in bench.build_scenes(0, 8, 3)]
+    scene = read_av2_scenario(av2_scenario_dir)
+    ctxs += [
+        DrivingContext.from_request(extract_request(scene, k))
+        for k in frames_with_history(scene, history=16, horizon=None)[::12]
+    ]
+    rng = np.random.default_rng(7)
+    ctxs += [random_scene(rng)[0] for _ in range(12)]
+    for ctx in ctxs:
+        for samples in (60, 400, 900):
+            with _kernels.use("numpy"):
+                want = sample_lattice(ctx, samples)
+            got = sample_lattice(ctx, samples)
+            for name in Lattice.__dataclass_fields__:
+                a, b = getattr(want, name), getattr(got, name)
+                if isinstance(a, np.ndarray):
+                    np.testing.assert_array_equal(b, a, err_msg=name)
+                else:
+                    assert a == b, name
+
+
 def test_a_sample_is_measured_alike_whatever_else_is_evaluated(ext: ModuleType) -> None:
     """The lazy selection integrates P_col a few samples at a time: a sample's values must not
     depend on the other rows (blocks of pairs end at sample boundaries in numpy, too)."""
