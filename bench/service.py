@@ -1,18 +1,26 @@
-"""Benchmark of the planning service over loopback: a real uvicorn, 1 then 2 workers.
+"""Benchmark of the planning service over loopback: a real uvicorn, before and after #19.
 
-    .venv/bin/python bench/service.py            # full run (~3-4 min on 2 cores)
+    .venv/bin/python bench/service.py            # full run (~6-8 min on 2 cores)
     .venv/bin/python bench/service.py --quick    # a smoke run
 
-The scene is an urban arterial: 400 samples, 32 agents (vehicles in both directions at normal
-headways, pedestrians on the sidewalks, cyclists at the curb), 128 map polylines (route, lanes,
-four signalised cross streets with turn connectors, crosswalks, stop lines, parked cars). For
-each worker count and encoding it runs a sequential scenario and two concurrent ones (4 and 8
-requests in flight, httpx async clients), each a fixed count of requests under a time cap, and
-reports client-side latency percentiles, throughput, the server's per-stage medians (from the
-response ``timing_ms``), the statuses and sample counts (the service lowers the sample count
-when the 100 ms budget would be exceeded), and the RSS of every uvicorn worker. It prints a
-table and writes ``bench/results/service.json`` with the machine's description. Targets are
-reported as PASS/MISS; the script never fails on them.
+Scenes: ``av2`` (default), the real Argoverse 2 frames of ``../shared/data`` (every frame with
+history, 14-40 agents, ~55 lanes, 400 samples, cycled); ``arterial``, a synthetic urban
+arterial (400 samples, 32 agents, 128 map polylines); ``light``, a light reference scene
+(3 vehicles, 100 samples: the HTTP layer's floor). Both answer levels are timed: ``trajectory``
+(the exact lazy selection) and ``summary`` (every sample's cost and risk).
+
+Before / after in one run (``--kernels numpy compiled``): one single-worker server per
+variant (``RISKMAP_KERNELS=numpy``: the numpy kernels and full evaluation, i.e. the code before
+#19 for ``summary``; the default: the compiled kernels), both up at once, and the sequential
+scenarios send each request to every variant in turn, so that the machine's load weighs on both
+alike. The concurrent scenarios (4 and 8 requests in flight, httpx async clients) run on the
+last variant with 1 and 2 workers. Each scenario is a fixed count of requests under a time cap;
+reported: client-side latency percentiles, throughput, the server's per-stage medians (from
+the response ``timing_ms``), the transport share (client latency minus the server's total),
+the statuses and sample counts (the service lowers the sample count when the 100 ms budget
+would be exceeded: ``degraded``), and the RSS of every uvicorn worker. It prints a table and
+writes ``bench/results/service.json`` with the machine's description and load averages.
+Targets (issue #19) are reported as PASS/MISS; the script never fails on them.
 """
 
 from __future__ import annotations
@@ -44,9 +52,13 @@ ORIGIN = (4000.0, -1400.0)
 HEADING = 0.7
 INTERSECTIONS = (-65.0, 35.0, 85.0, 135.0, 185.0)
 STAGES = ("decode", "context", "inference", "planning", "encode", "total")
-TARGETS = {
-    "one_worker_seq_p50_ms": 15.0,
-    "one_worker_seq_p99_ms": 30.0,
+AV2_DIR = ROOT.parent / "shared" / "data" / "av2" / "motion_forecasting"
+KERNEL_VARIANTS = {"numpy": {"RISKMAP_KERNELS": "numpy"}, "compiled": {}}
+TARGETS = {  # issue #19, on the AV2 frames, JSON, client side
+    "trajectory_seq_p50_ms": 15.0,
+    "trajectory_seq_p99_ms": 30.0,
+    "summary_seq_p50_ms": 25.0,
+    "summary_seq_p99_ms": 45.0,
     "two_workers_rps": 100.0,
     "two_workers_p99_ms": 60.0,
     "rss_mb_per_worker": 400.0,
@@ -116,6 +128,28 @@ def light_request() -> dict[str, Any]:
         lanes=3, ego_lane=1, agents=agents, origin=ORIGIN, heading=HEADING, num_samples=100
     )
     return orjson.loads(orjson.dumps(doc, option=orjson.OPT_SERIALIZE_NUMPY))
+
+
+def av2_requests(folder: Path, num_samples: int = 400) -> list[dict[str, Any]]:
+    """The plan-v1 request of every frame with 16 steps of history in each AV2 scenario under
+    ``folder`` (empty where the data is absent)."""
+    from riskmap.extract import extract_request, frames_with_history
+    from riskmap.io.av2 import read_av2_scenario
+
+    docs = []
+    for d in sorted(p for p in folder.glob("*") if p.is_dir()) if folder.is_dir() else []:
+        scene = read_av2_scenario(d)
+        for k in frames_with_history(scene, history=16, horizon=None):
+            doc = extract_request(scene, k, num_samples=num_samples)
+            docs.append(orjson.loads(orjson.dumps(doc, option=orjson.OPT_SERIALIZE_NUMPY)))
+    return docs
+
+
+def with_level(doc: dict[str, Any], level: str) -> dict[str, Any]:
+    """The request with ``options.return`` set to ``level``."""
+    out = dict(doc)
+    out["options"] = {**doc.get("options", {}), "return": level}
+    return out
 
 
 def bench_request(num_samples: int = 400) -> dict[str, Any]:
@@ -202,10 +236,12 @@ def bench_request(num_samples: int = 400) -> dict[str, Any]:
 class ServerProcess:
     """``python -m service`` with N workers on a loopback port (a :class:`LocalService`)."""
 
-    def __init__(self, workers: int, log_dir: Path, extra_env: dict[str, str]) -> None:
+    def __init__(
+        self, workers: int, log_dir: Path, extra_env: dict[str, str], name: str = ""
+    ) -> None:
         self.workers = workers
         self.service = LocalService.start(
-            extra_env, log=log_dir / f"service-{workers}w.log", workers=workers
+            extra_env, log=log_dir / f"service-{name}{workers}w.log", workers=workers
         )
         self.port = self.service.port
         self.url = self.service.url
@@ -265,12 +301,20 @@ def _decode(content: bytes, ct: str) -> Any:
 
 
 async def run_load(
-    url: str, body: bytes, ctype: str, concurrency: int, count: int, cap_s: float, warm: int = 10
+    url: str,
+    bodies: list[bytes],
+    ctype: str,
+    concurrency: int,
+    count: int,
+    cap_s: float,
+    warm: int = 10,
 ) -> dict[str, Any]:
+    """``count`` requests (cycling through ``bodies``), ``concurrency`` in flight."""
     headers = {"content-type": ctype}
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     async with httpx.AsyncClient(base_url=url, timeout=30.0, limits=limits) as client:
-        for _ in range(warm):  # connections, caches and the server's estimate settle
+        for i in range(warm):  # connections, caches and the server's estimate settle
+            body = bodies[i % len(bodies)]
             (await client.post("/v1/plan", content=body, headers=headers)).raise_for_status()
         latencies: list[float] = []
         answers: list[tuple[int, bytes, str]] = []
@@ -281,6 +325,7 @@ async def run_load(
         async def worker() -> None:
             nonlocal issued, shed
             while issued < count and time.perf_counter() < t_end:
+                body = bodies[issued % len(bodies)]
                 issued += 1  # reserve one of the count before awaiting
                 t0 = time.perf_counter()
                 r = await client.post("/v1/plan", content=body, headers=headers)
@@ -295,18 +340,61 @@ async def run_load(
         t0 = time.perf_counter()
         await asyncio.gather(*(worker() for _ in range(concurrency)))
         wall = time.perf_counter() - t0
+    return summarize_answers(latencies, answers, wall, shed)
+
+
+async def run_alternating(
+    urls: dict[str, str], bodies: list[bytes], ctype: str, count: int, cap_s: float, warm: int = 10
+) -> dict[str, dict[str, Any]]:
+    """Sequential requests, each body sent to every server in turn (``urls``: variant -> URL):
+    the variants see the same requests under the same load. Results per variant."""
+    headers = {"content-type": ctype}
+    clients = {v: httpx.AsyncClient(base_url=u, timeout=30.0) for v, u in urls.items()}
+    lat: dict[str, list[float]] = {v: [] for v in urls}
+    ans: dict[str, list[tuple[int, bytes, str]]] = {v: [] for v in urls}
+    try:
+        for i in range(warm):
+            for c in clients.values():
+                body = bodies[i % len(bodies)]
+                (await c.post("/v1/plan", content=body, headers=headers)).raise_for_status()
+        t_end = time.perf_counter() + cap_s
+        wall = dict.fromkeys(urls, 0.0)
+        for i in range(count):
+            if time.perf_counter() > t_end:
+                break
+            body = bodies[i % len(bodies)]
+            for v, c in clients.items():
+                t0 = time.perf_counter()
+                r = await c.post("/v1/plan", content=body, headers=headers)
+                dt = time.perf_counter() - t0
+                wall[v] += dt
+                lat[v].append(dt * 1e3)
+                ans[v].append((r.status_code, r.content, r.headers.get("content-type", "")))
+    finally:
+        for c in clients.values():
+            await c.aclose()
+    return {v: summarize_answers(lat[v], ans[v], wall[v], 0) for v in urls}
+
+
+def summarize_answers(
+    latencies: list[float], answers: list[tuple[int, bytes, str]], wall: float, shed: int
+) -> dict[str, Any]:
+    """Percentiles, throughput, the server's stage medians, transport, statuses, samples."""
     stages: dict[str, list[float]] = {s: [] for s in STAGES}
+    transport: list[float] = []
     statuses: dict[str, int] = {}
     samples: list[int] = []
-    for code, content, ct in answers:
+    for latency, (code, content, ct) in zip(latencies, answers, strict=True):
         if code != 200:
             statuses[str(code)] = statuses.get(str(code), 0) + 1
             continue
         doc = _decode(content, ct)
         statuses[doc["status"]] = statuses.get(doc["status"], 0) + 1
-        samples.append(doc["samples"]["count"])
+        if "samples" in doc:
+            samples.append(doc["samples"]["count"])
         for s in STAGES:
             stages[s].append(doc["timing_ms"][s])
+        transport.append(latency - doc["timing_ms"]["total"])
     lat = np.asarray(latencies)
     return {
         "requests": len(latencies),
@@ -317,12 +405,13 @@ async def run_load(
         "p99_ms": round(float(np.percentile(lat, 99)), 2),
         "max_ms": round(float(lat.max()), 2),
         "stage_median_ms": {
-            s: round(statistics.median(v), 3) if v else None for s, v in stages.items()
+            **{s: round(statistics.median(v), 3) if v else None for s, v in stages.items()},
+            "transport": round(statistics.median(transport), 3) if transport else None,
         },
         "statuses": statuses,
         "shed_503": shed,
-        "samples_median": int(statistics.median(samples)) if samples else 0,
-        "samples_min": min(samples) if samples else 0,
+        "samples_median": int(statistics.median(samples)) if samples else None,
+        "samples_min": min(samples) if samples else None,
     }
 
 
@@ -364,50 +453,68 @@ def machine() -> dict[str, Any]:
 
 def table(results: list[dict[str, Any]]) -> str:
     cols = (
-        f"{'scene':<8} {'workers':>7} {'enc':>7} {'conc':>4} {'n':>4} {'req/s':>7} {'p50':>7} "
-        f"{'p95':>7} {'p99':>7} {'max':>7} | {'dec':>5} {'ctx':>5} {'inf':>5} {'plan':>6} "
-        f"{'enc':>5} {'tot':>6} | {'samples':>7} {'status':<26} {'RSS MB':>9}"
+        f"{'scene':<8} {'variant':>8} {'level':>10} {'w':>1} {'enc':>7} {'conc':>4} {'n':>4} "
+        f"{'req/s':>6} {'p50':>6} {'p95':>6} {'p99':>6} {'max':>6} | {'trans':>5} {'dec':>5} "
+        f"{'ctx':>5} {'inf':>5} {'plan':>6} {'enc':>5} {'tot':>6} | {'samples':>7} "
+        f"{'status':<24} {'RSS MB':>7}"
     )
     lines = [cols, "-" * len(cols)]
+
+    def f(x: float | None, w: int, d: int) -> str:
+        return f"{'-':>{w}}" if x is None else f"{x:>{w}.{d}f}"
+
     for r in results:
         s = r["stage_median_ms"]
         st = ",".join(f"{k}:{v}" for k, v in sorted(r["statuses"].items()))
         st += f",shed:{r['shed_503']}" if r["shed_503"] else ""
         rss = "/".join(f"{x:.0f}" for x in r["rss_mb"])
+        samples = "-" if r["samples_median"] is None else str(r["samples_median"])
         lines.append(
-            f"{r['scene']:<8} {r['workers']:>7} {r['encoding']:>7} {r['concurrency']:>4} "
-            f"{r['requests']:>4} {r['rps']:>7.1f} {r['p50_ms']:>7.1f} {r['p95_ms']:>7.1f} "
-            f"{r['p99_ms']:>7.1f} {r['max_ms']:>7.1f} | {s['decode']:>5.2f} {s['context']:>5.2f} "
-            f"{s['inference']:>5.2f} {s['planning']:>6.1f} {s['encode']:>5.2f} {s['total']:>6.1f}"
-            f" | {r['samples_median']:>7} {st:<26} {rss:>9}"
+            f"{r['scene']:<8} {r['variant']:>8} {r['level']:>10} {r['workers']:>1} "
+            f"{r['encoding']:>7} {r['concurrency']:>4} {r['requests']:>4} {r['rps']:>6.1f} "
+            f"{r['p50_ms']:>6.1f} {r['p95_ms']:>6.1f} {r['p99_ms']:>6.1f} {r['max_ms']:>6.1f} | "
+            f"{f(s['transport'], 5, 2)} {f(s['decode'], 5, 2)} {f(s['context'], 5, 2)} "
+            f"{f(s['inference'], 5, 2)} {f(s['planning'], 6, 1)} {f(s['encode'], 5, 2)} "
+            f"{f(s['total'], 6, 1)} | {samples:>7} {st:<24} {rss:>7}"
         )
     return "\n".join(lines)
 
 
-def verdicts(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    results = [r for r in results if r["scene"] == "arterial"]
-    seq1 = [r for r in results if r["workers"] == 1 and r["concurrency"] == 1]
-    two = [r for r in results if r["workers"] == 2 and r["concurrency"] > 1]
+def verdicts(results: list[dict[str, Any]], variant: str) -> dict[str, dict[str, Any]]:
+    """PASS / MISS of the issue's targets, on the AV2 rows of ``variant`` (the 'after')."""
+    rows = [r for r in results if r["scene"] == "av2" and r["variant"] == variant]
     out: dict[str, dict[str, Any]] = {}
-    for r in seq1:
-        ok = r["p50_ms"] <= TARGETS["one_worker_seq_p50_ms"]
-        ok = ok and r["p99_ms"] <= TARGETS["one_worker_seq_p99_ms"]
-        out[f"1 worker sequential {r['encoding']}: p50 <= 15 ms and p99 <= 30 ms"] = {
-            "measured": f"p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms",
-            "verdict": "PASS" if ok else "MISS",
-        }
+    for level in ("trajectory", "summary"):
+        seq = [
+            r
+            for r in rows
+            if r["workers"] == 1
+            and r["concurrency"] == 1
+            and r["encoding"] == "json"
+            and r["level"] == level
+        ]
+        for r in seq:
+            p50, p99 = TARGETS[f"{level}_seq_p50_ms"], TARGETS[f"{level}_seq_p99_ms"]
+            degraded = r["statuses"].get("degraded", 0)
+            ok = r["p50_ms"] <= p50 and r["p99_ms"] <= p99 and degraded == 0
+            out[f"1 worker sequential JSON {level}: p50 <= {p50:g} ms, p99 <= {p99:g} ms, "
+                "none degraded"] = {
+                "measured": f"p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms, {degraded} degraded",
+                "verdict": "PASS" if ok else "MISS",
+            }  # fmt: skip
+    two = [r for r in rows if r["workers"] == 2 and r["concurrency"] > 1]
     if two:
         fit = [r for r in two if r["p99_ms"] <= TARGETS["two_workers_p99_ms"]]
         best = max(fit or two, key=lambda r: r["rps"])
         ok = bool(fit) and best["rps"] >= TARGETS["two_workers_rps"]
         out["2 workers: >= 100 req/s at p99 <= 60 ms"] = {
             "measured": (
-                f"best {best['rps']} req/s at p99 {best['p99_ms']} ms "
-                f"({best['encoding']}, {best['concurrency']} in flight)"
+                f"best {best['rps']} req/s at p99 {best['p99_ms']} ms ({best['level']}, "
+                f"{best['encoding']}, {best['concurrency']} in flight)"
             ),
             "verdict": "PASS" if ok else "MISS",
         }
-    rss = max((x for r in results for x in r["rss_mb"]), default=float("nan"))
+    rss = max((x for r in rows for x in r["rss_mb"]), default=float("nan"))
     out["RSS <= 400 MB per worker"] = {
         "measured": f"max {rss:.0f} MB",
         "verdict": "PASS" if rss <= TARGETS["rss_mb_per_worker"] else "MISS",
@@ -415,79 +522,170 @@ def verdicts(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def side_by_side(results: list[dict[str, Any]], variants: list[str]) -> list[str]:
+    """p50 / p99 of the sequential rows of every variant, per scene and level."""
+    if len(variants) < 2:
+        return []
+    lines = [f"sequential p50 / p99 ms side by side ({' -> '.join(variants)}):"]
+    keys = sorted(
+        {(r["scene"], r["level"], r["encoding"]) for r in results if r["concurrency"] == 1}
+    )
+    for scene, level, enc in keys:
+        got = [
+            next(
+                (
+                    r
+                    for r in results
+                    if (r["scene"], r["level"], r["encoding"], r["variant"])
+                    == (scene, level, enc, v)
+                    and r["concurrency"] == 1
+                    and r["workers"] == 1
+                ),
+                None,
+            )
+            for v in variants
+        ]
+        if not all(got):
+            continue
+        cells = [f"{r['variant']} {r['p50_ms']:.1f} / {r['p99_ms']:.1f}" for r in got]  # type: ignore[index]
+        speed = got[0]["p50_ms"] / got[-1]["p50_ms"]  # type: ignore[index]
+        lines.append(
+            f"  {scene:<8} {level:>10} {enc:>7}: " + "  ".join(cells) + f"  (p50 x{speed:.1f})"
+        )
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--scenes", nargs="+", default=["av2", "arterial", "light"])
+    ap.add_argument("--levels", nargs="+", default=["trajectory", "summary"])
+    ap.add_argument(
+        "--kernels",
+        nargs="+",
+        choices=list(KERNEL_VARIANTS),
+        default=list(KERNEL_VARIANTS),
+        help="variants timed side by side (sequential rows); the last one also runs concurrent",
+    )
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="concurrent rows")
     ap.add_argument("--encodings", nargs="+", default=["json", "msgpack"])
-    ap.add_argument("--concurrency", type=int, nargs="+", default=[1, 4, 8])
+    ap.add_argument("--concurrency", type=int, nargs="+", default=[4, 8])
     ap.add_argument("--sequential", type=int, default=200, help="requests, sequential scenario")
     ap.add_argument("--concurrent", type=int, default=400, help="requests, concurrent scenario")
-    ap.add_argument("--cap", type=float, default=20.0, help="time cap per scenario, s")
+    ap.add_argument("--cap", type=float, default=40.0, help="time cap per scenario, s")
     ap.add_argument("--quick", action="store_true", help="30/60 requests, 10 s cap")
     ap.add_argument("--budget-ms", type=float, help="RISKMAP_BUDGET_MS (default: the service's)")
+    ap.add_argument("--av2-dir", type=Path, default=AV2_DIR, help="AV2 scenarios (folders)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "service.json")
     args = ap.parse_args(argv)
     if args.quick:
         args.sequential, args.concurrent, args.cap = 30, 60, 10.0
-    doc = bench_request()
-    light = light_request()
-    bodies = {}
-    for scene, d in (("arterial", doc), ("light", light)):
-        bodies[scene, "json"] = (orjson.dumps(d), "application/json")
-        bodies[scene, "msgpack"] = (msgpack.packb(d), "application/msgpack")
+    docs: dict[str, list[dict[str, Any]]] = {}
+    for scene in args.scenes:
+        if scene == "av2":
+            docs[scene] = av2_requests(args.av2_dir)
+            if not docs[scene]:
+                print(
+                    f"no AV2 frames under {args.av2_dir}: the av2 scene is skipped", file=sys.stderr
+                )
+                del docs[scene]
+        elif scene == "arterial":
+            docs[scene] = [bench_request()]
+        elif scene == "light":
+            docs[scene] = [light_request()]
+        else:
+            raise SystemExit(f"unknown scene {scene!r} (av2, arterial, light)")
+    bodies: dict[tuple[str, str, str], tuple[list[bytes], str]] = {}
+    for scene, ds in docs.items():
+        for level in args.levels:
+            leveled = [with_level(d, level) for d in ds]
+            bodies[scene, level, "json"] = ([orjson.dumps(d) for d in leveled], "application/json")
+            bodies[scene, level, "msgpack"] = (
+                [msgpack.packb(d) for d in leveled],
+                "application/msgpack",
+            )
     results: list[dict[str, Any]] = []
     load_start = os.getloadavg()
+    base_env = {} if args.budget_ms is None else {"RISKMAP_BUDGET_MS": str(args.budget_ms)}
+
+    def record(res: dict[str, Any], **labels: Any) -> None:
+        res.update(labels)
+        results.append(res)
+        print(
+            f"  {labels['scene']} {labels['variant']} {labels['level']} {labels['workers']}w "
+            f"{labels['encoding']:>7} c={labels['concurrency']}: {res['rps']} req/s, "
+            f"p50 {res['p50_ms']} ms, p99 {res['p99_ms']} ms",
+            file=sys.stderr,
+        )
+
     with tempfile.TemporaryDirectory() as tmp:
+        # sequential, one worker per variant, every request to each variant in turn
+        servers = {
+            v: ServerProcess(1, Path(tmp), {**base_env, **KERNEL_VARIANTS[v]}, name=f"{v}-")
+            for v in args.kernels
+        }
+        try:
+            for server in servers.values():
+                server.wait_ready()
+            urls = {v: srv.url for v, srv in servers.items()}
+            for (scene, level, enc), (blist, ctype) in bodies.items():
+                if enc not in args.encodings or (scene == "light" and enc != "json"):
+                    continue
+                out = asyncio.run(run_alternating(urls, blist, ctype, args.sequential, args.cap))
+                for v, res in out.items():
+                    rss = [round(rss_mb(p), 1) for p in servers[v].worker_pids()]
+                    record(res, scene=scene, variant=v, level=level, workers=1, encoding=enc,
+                           concurrency=1, body_bytes=int(np.mean([len(b) for b in blist])),
+                           rss_mb=rss)  # fmt: skip
+        finally:
+            for server in servers.values():
+                server.stop()
+        # concurrent load on the last variant (the 'after')
+        after = args.kernels[-1]
         for workers in args.workers:
-            env = {} if args.budget_ms is None else {"RISKMAP_BUDGET_MS": str(args.budget_ms)}
-            server = ServerProcess(workers, Path(tmp), env)
+            server = ServerProcess(
+                workers, Path(tmp), {**base_env, **KERNEL_VARIANTS[after]}, name=f"{after}-"
+            )
             try:
                 server.wait_ready()
                 pids = server.worker_pids()
-                plan = [
-                    ("arterial", enc, conc) for enc in args.encodings for conc in args.concurrency
-                ]
-                if workers == 1:  # the HTTP layer's floor, for reference (no verdict)
-                    plan += [("light", enc, 1) for enc in args.encodings]
-                for scene, enc, conc in plan:
-                    body, ctype = bodies[scene, enc]
-                    count = args.sequential if conc == 1 else args.concurrent
-                    res = asyncio.run(run_load(server.url, body, ctype, conc, count, args.cap))
-                    res.update(
-                        scene=scene,
-                        workers=workers,
-                        encoding=enc,
-                        concurrency=conc,
-                        body_bytes=len(body),
-                        rss_mb=[round(rss_mb(p), 1) for p in pids],
-                    )
-                    results.append(res)
-                    print(
-                        f"  {scene} {workers}w {enc:>7} c={conc}: {res['rps']} req/s, "
-                        f"p50 {res['p50_ms']} ms, p99 {res['p99_ms']} ms",
-                        file=sys.stderr,
-                    )
+                for (scene, level, enc), (blist, ctype) in bodies.items():
+                    if scene != "av2" or enc not in args.encodings:
+                        continue
+                    for conc in args.concurrency:
+                        res = asyncio.run(
+                            run_load(server.url, blist, ctype, conc, args.concurrent, args.cap)
+                        )
+                        record(res, scene=scene, variant=after, level=level, workers=workers,
+                               encoding=enc, concurrency=conc,
+                               body_bytes=int(np.mean([len(b) for b in blist])),
+                               rss_mb=[round(rss_mb(p), 1) for p in pids])  # fmt: skip
             finally:
                 server.stop()
     report = {
-        "scene": {
-            "num_samples": 400,
-            "agents": len(doc["agents"]),
-            "map_polylines": sum(len(v) for v in doc["map"].values()),
-            "json_bytes": len(bodies["arterial", "json"][0]),
-            "msgpack_bytes": len(bodies["arterial", "msgpack"][0]),
-            "light": "reference rows: 3 vehicles ahead, 3 lanes, 100 samples (no verdict)",
+        "scenes": {
+            scene: {
+                "requests": len(ds),
+                "agents_median": int(np.median([len(d["agents"]) for d in ds])),
+                "map_polylines_median": int(
+                    np.median([sum(len(v) for v in d["map"].values()) for d in ds])
+                ),
+                "json_bytes_median": int(np.median([len(orjson.dumps(d)) for d in ds])),
+            }
+            for scene, ds in docs.items()
         },
         "machine": {
             **machine(),
             "load_avg_1min_start_end": [round(load_start[0], 2), round(os.getloadavg()[0], 2)],
         },
         "budget_ms": args.budget_ms or 100.0,
+        "variants": {v: KERNEL_VARIANTS[v] for v in args.kernels},
         "targets": TARGETS,
         "results": results,
-        "verdicts": verdicts(results),
+        "verdicts": verdicts(results, args.kernels[-1]),
     }
     print(table(results))
+    for line in side_by_side(results, args.kernels):
+        print(line)
     m = report["machine"]
     print(
         f"\n{m['cpu']}, {m['cores']} cores; 1-min load average at start/end: "

@@ -308,7 +308,9 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
     ]
     kept: dict[str, list[int]] = {}
     for name, polys in groups:  # obstacles and lights have priority over context lanes
-        k = _clip_nearest(polys, nearest(polys), max(budget, 0), name, warnings)
+        room = max(budget, 0)
+        centres = nearest(polys) if len(polys) > room else np.zeros((0, 2))  # only to clip
+        k = _clip_nearest(polys, centres, room, name, warnings)
         kept[name] = k
         budget -= len(k)
 
