@@ -23,7 +23,7 @@ from typing import Any
 
 ENV_VAR = "RISKMAP_KERNELS"
 CHOICES = ("auto", "numpy", "scalar", "avx2")
-EXPECTED_VERSION = 6  # KERNELS_VERSION in riskmap/_kernels_c.c
+EXPECTED_VERSION = 7  # KERNELS_VERSION in riskmap/_kernels_c.c
 
 
 def _load() -> tuple[ModuleType | None, str]:

@@ -28,7 +28,7 @@
 
 /* bumped whenever a kernel's arguments or results change; riskmap/_kernels.py refuses a build
  * whose version differs from the one it expects (a stale in-place build after a pull) */
-#define KERNELS_VERSION 6
+#define KERNELS_VERSION 7
 
 /* constants of riskmap/measurements.py (checked against it by riskmap/_kernels.py) */
 #define PRUNE_Z 3.3
@@ -91,6 +91,10 @@ typedef struct {
     double weight[BATCH]; /* the mode's probability */
     int32_t triple[BATCH]; /* which triple of the batch the pair belongs to */
     double mass[BATCH];
+    /* what the prune stage keeps of each pair for the octagon stage: the mode's mean and
+     * covariance in the ego frame at the point, the relative heading, the agent half extents */
+    double mx[BATCH], my[BATCH], cxx[BATCH], cxy[BATCH], cyy[BATCH];
+    double c_rel[BATCH], s_rel[BATCH], ah0[BATCH], ah1[BATCH];
     int n;
 } pair_batch;
 
@@ -323,15 +327,16 @@ typedef struct {
     const int64_t *n_i, *t_i;
     const float *cx, *cy, *gate2; /* (K,) */
     Py_ssize_t K;
-    const double *mode_rows; /* (10, N * M * T) */
-    Py_ssize_t nmt;
+    /* (N, T, 10, MP) per (agent, step): mean x, y, covariance xx, yy, xy, heading cos, sin,
+     * half extents, probability of each mode (MP: the modes padded to a multiple of 4) */
+    const double *modes;
     const double *points; /* (3, S * T): x, y, heading of every sample point */
     Py_ssize_t st;
-    const uint8_t *mode_ok; /* (N, M) */
+    const uint8_t *mode_ok; /* (N, MP) */
     const float *table;
     double *log_free; /* (S * T,) */
     double ego_a, ego_b;
-    Py_ssize_t T, M;
+    Py_ssize_t T, MP;
     int simd;
 } pcol_args;
 
@@ -345,11 +350,85 @@ typedef struct {
     int n;
 } triple_list;
 
+/* the octagon (measurements._octagon) and the Cholesky factor (measurements._polygon_mass)
+ * of kept pair i */
+static inline void octagon_scalar(pair_batch *pb, int i, double ego_a, double ego_b) {
+    double c_rel = pb->c_rel[i], s_rel = pb->s_rel[i], ah0 = pb->ah0[i], ah1 = pb->ah1[i];
+    int q1 = c_rel > 0 && s_rel >= 0, q2 = c_rel <= 0 && s_rel > 0, q3 = c_rel < 0 && s_rel <= 0;
+    double cr = q1 ? c_rel : q2 ? s_rel : q3 ? -c_rel : -s_rel;
+    double sr = q1 ? s_rel : q2 ? -c_rel : q3 ? -s_rel : c_rel;
+    int odd = q2 || !(q1 || q3);
+    double p = odd ? ah1 : ah0, q = odd ? ah0 : ah1;
+    double pc = p * cr, ps = p * sr, qc = q * cr, qs = q * sr;
+    for (int v = 0; v < NV; v++) {
+        double vx = ego_a * EX[v] + pc * SX[v] - qs * SY[v];
+        double vy = ego_b * EY[v] + ps * SX[v] + qc * SY[v];
+        pb->rx[v][i] = (float)(vx - pb->mx[i]);
+        pb->ry[v][i] = (float)(vy - pb->my[i]);
+    }
+    double l11 = sqrt(pb->cxx[i]);
+    double l21 = pb->cxy[i] / l11;
+    double r = pb->cyy[i] - l21 * l21;
+    double l22 = sqrt(r > 1e-12 || r != r ? r : 1e-12);
+    pb->inv11[i] = (float)(1.0 / l11);
+    pb->inv22[i] = (float)(1.0 / l22);
+    pb->l21[i] = (float)l21;
+}
+
+#if RK_HAVE_AVX2
+/* octagon_scalar for the kept pairs i .. i + 3 */
+__attribute__((target("avx2"))) static void octagon4_avx2(pair_batch *pb, int i, double ego_a,
+                                                          double ego_b) {
+    const __m256d zero = _mm256_setzero_pd(), negz = _mm256_set1_pd(-0.0);
+    __m256d c = _mm256_loadu_pd(pb->c_rel + i), s = _mm256_loadu_pd(pb->s_rel + i);
+    __m256d ah0 = _mm256_loadu_pd(pb->ah0 + i), ah1 = _mm256_loadu_pd(pb->ah1 + i);
+    __m256d q1 = _mm256_and_pd(_mm256_cmp_pd(c, zero, _CMP_GT_OQ), _mm256_cmp_pd(s, zero, _CMP_GE_OQ));
+    __m256d q2 = _mm256_and_pd(_mm256_cmp_pd(c, zero, _CMP_LE_OQ), _mm256_cmp_pd(s, zero, _CMP_GT_OQ));
+    __m256d q3 = _mm256_and_pd(_mm256_cmp_pd(c, zero, _CMP_LT_OQ), _mm256_cmp_pd(s, zero, _CMP_LE_OQ));
+    __m256d nc = _mm256_xor_pd(c, negz), ns = _mm256_xor_pd(s, negz); /* -c, -s exactly */
+    /* the quadrants are disjoint: blend from the default case up */
+    __m256d cr = _mm256_blendv_pd(_mm256_blendv_pd(_mm256_blendv_pd(ns, nc, q3), s, q2), c, q1);
+    __m256d sr = _mm256_blendv_pd(_mm256_blendv_pd(_mm256_blendv_pd(c, ns, q3), nc, q2), s, q1);
+    __m256d odd = _mm256_or_pd(q2, _mm256_andnot_pd(_mm256_or_pd(q1, q3),
+                                                    _mm256_castsi256_pd(_mm256_set1_epi64x(-1))));
+    __m256d p = _mm256_blendv_pd(ah0, ah1, odd), q = _mm256_blendv_pd(ah1, ah0, odd);
+    __m256d pc = _mm256_mul_pd(p, cr), ps = _mm256_mul_pd(p, sr);
+    __m256d qc = _mm256_mul_pd(q, cr), qs = _mm256_mul_pd(q, sr);
+    __m256d mx = _mm256_loadu_pd(pb->mx + i), my = _mm256_loadu_pd(pb->my + i);
+    for (int v = 0; v < NV; v++) {
+        __m256d vx = _mm256_sub_pd(
+            _mm256_add_pd(_mm256_set1_pd(ego_a * EX[v]), _mm256_mul_pd(pc, _mm256_set1_pd(SX[v]))),
+            _mm256_mul_pd(qs, _mm256_set1_pd(SY[v])));
+        __m256d vy = _mm256_add_pd(
+            _mm256_add_pd(_mm256_set1_pd(ego_b * EY[v]), _mm256_mul_pd(ps, _mm256_set1_pd(SX[v]))),
+            _mm256_mul_pd(qc, _mm256_set1_pd(SY[v])));
+        _mm_storeu_ps(pb->rx[v] + i, _mm256_cvtpd_ps(_mm256_sub_pd(vx, mx)));
+        _mm_storeu_ps(pb->ry[v] + i, _mm256_cvtpd_ps(_mm256_sub_pd(vy, my)));
+    }
+    __m256d l11 = _mm256_sqrt_pd(_mm256_loadu_pd(pb->cxx + i));
+    __m256d l21 = _mm256_div_pd(_mm256_loadu_pd(pb->cxy + i), l11);
+    __m256d r = _mm256_sub_pd(_mm256_loadu_pd(pb->cyy + i), _mm256_mul_pd(l21, l21));
+    const __m256d eps = _mm256_set1_pd(1e-12);
+    __m256d keep_r = _mm256_or_pd(_mm256_cmp_pd(r, eps, _CMP_GT_OQ), _mm256_cmp_pd(r, r, _CMP_UNORD_Q));
+    __m256d l22 = _mm256_sqrt_pd(_mm256_blendv_pd(eps, r, keep_r));
+    const __m256d one = _mm256_set1_pd(1.0);
+    _mm_storeu_ps(pb->inv11 + i, _mm256_cvtpd_ps(_mm256_div_pd(one, l11)));
+    _mm_storeu_ps(pb->inv22 + i, _mm256_cvtpd_ps(_mm256_div_pd(one, l22)));
+    _mm_storeu_ps(pb->l21 + i, _mm256_cvtpd_ps(l21));
+}
+#endif
+
 static void flush(pair_batch *pb, triple_list *tl, const pcol_args *a) {
+    int i = 0;
+#if RK_HAVE_AVX2
+    if (a->simd)
+        for (; i + 4 <= pb->n; i += 4) octagon4_avx2(pb, i, a->ego_a, a->ego_b);
+#endif
+    for (; i < pb->n; i++) octagon_scalar(pb, i, a->ego_a, a->ego_b);
     if (pb->n) batch_masses(pb, a->table, a->simd);
     double acc[BATCH];
     for (int j = 0; j < tl->n; j++) acc[j] = 0.0;
-    for (int i = 0; i < pb->n; i++) acc[pb->triple[i]] += pb->mass[i] * pb->weight[i];
+    for (int k = 0; k < pb->n; k++) acc[pb->triple[k]] += pb->mass[k] * pb->weight[k];
     for (int j = 0; j < tl->n; j++) {
         double p = acc[j];
         if (p != 0.0) { /* NaN included, as np.flatnonzero */
@@ -361,58 +440,110 @@ static void flush(pair_batch *pb, triple_list *tl, const pcol_args *a) {
     tl->n = 0;
 }
 
-/* one (sample point, agent mode) pair: frame change, prune, octagon, Cholesky; appends the pair
- * to the batch when it is kept (measurements._add_log_free, operation for operation) */
-static inline void push_pair(pair_batch *pb, int trip, const double *mr, Py_ssize_t nmt,
-                             Py_ssize_t col, double px, double py, double cos_psi,
-                             double sin_psi, double ego_a, double ego_b) {
-    double dx = mr[col] - px, dy = mr[nmt + col] - py;
-    double mx = cos_psi * dx + sin_psi * dy;
-    double my = -sin_psi * dx + cos_psi * dy;
-    double vxx = mr[2 * nmt + col], vyy = mr[3 * nmt + col], vxy = mr[4 * nmt + col];
-    double cc = cos_psi * cos_psi, ss = sin_psi * sin_psi, cs = cos_psi * sin_psi;
-    double cxx = cc * vxx + 2 * cs * vxy + ss * vyy;
-    double cyy = ss * vxx - 2 * cs * vxy + cc * vyy;
-    double cxy = (cc - ss) * vxy + cs * (vyy - vxx);
-    double m5 = mr[5 * nmt + col], m6 = mr[6 * nmt + col];
-    double c_rel = m5 * cos_psi + m6 * sin_psi;
-    double s_rel = m6 * cos_psi - m5 * sin_psi;
-    double ac = fabs(c_rel), as = fabs(s_rel);
-    double ah0 = mr[7 * nmt + col], ah1 = mr[8 * nmt + col];
-    double ext_x = ego_a + ah0 * ac + ah1 * as;
-    double ext_y = ego_b + ah0 * as + ah1 * ac;
-    if (!(fabs(mx) - ext_x < PRUNE_Z * sqrt(cxx) && fabs(my) - ext_y < PRUNE_Z * sqrt(cyy)))
-        return;
-    /* the octagon (measurements._octagon) */
-    int q1 = c_rel > 0 && s_rel >= 0, q2 = c_rel <= 0 && s_rel > 0, q3 = c_rel < 0 && s_rel <= 0;
-    double cr = q1 ? c_rel : q2 ? s_rel : q3 ? -c_rel : -s_rel;
-    double sr = q1 ? s_rel : q2 ? -c_rel : q3 ? -s_rel : c_rel;
-    int odd = q2 || !(q1 || q3);
-    double p = odd ? ah1 : ah0, q = odd ? ah0 : ah1;
-    double pc = p * cr, ps = p * sr, qc = q * cr, qs = q * sr;
+/* append a kept pair's parameters (the prune stage's output) */
+static inline void keep_pair(pair_batch *pb, int trip, double mx, double my, double cxx,
+                             double cxy, double cyy, double c_rel, double s_rel, double ah0,
+                             double ah1, double w) {
     int i = pb->n;
-    for (int v = 0; v < NV; v++) {
-        double vx = ego_a * EX[v] + pc * SX[v] - qs * SY[v];
-        double vy = ego_b * EY[v] + ps * SX[v] + qc * SY[v];
-        pb->rx[v][i] = (float)(vx - mx);
-        pb->ry[v][i] = (float)(vy - my);
-    }
-    /* the Cholesky factor (measurements._polygon_mass) */
-    double l11 = sqrt(cxx);
-    double l21 = cxy / l11;
-    double r = cyy - l21 * l21;
-    double l22 = sqrt(r > 1e-12 || r != r ? r : 1e-12);
-    pb->inv11[i] = (float)(1.0 / l11);
-    pb->inv22[i] = (float)(1.0 / l22);
-    pb->l21[i] = (float)l21;
-    pb->weight[i] = mr[9 * nmt + col];
+    pb->mx[i] = mx;
+    pb->my[i] = my;
+    pb->cxx[i] = cxx;
+    pb->cxy[i] = cxy;
+    pb->cyy[i] = cyy;
+    pb->c_rel[i] = c_rel;
+    pb->s_rel[i] = s_rel;
+    pb->ah0[i] = ah0;
+    pb->ah1[i] = ah1;
+    pb->weight[i] = w;
     pb->triple[i] = trip;
     pb->n = i + 1;
 }
 
+/* the prune stage of one (sample point, agent mode) pair: frame change and the bounding-box
+ * test (measurements._add_log_free, operation for operation); md: the (10, MP) rows of the
+ * (agent, step), m the mode */
+static inline void prune_scalar(pair_batch *pb, int trip, const double *md, Py_ssize_t MP,
+                                Py_ssize_t m, double px, double py, double cos_psi,
+                                double sin_psi, double ego_a, double ego_b) {
+    double dx = md[m] - px, dy = md[MP + m] - py;
+    double mx = cos_psi * dx + sin_psi * dy;
+    double my = -sin_psi * dx + cos_psi * dy;
+    double vxx = md[2 * MP + m], vyy = md[3 * MP + m], vxy = md[4 * MP + m];
+    double cc = cos_psi * cos_psi, ss = sin_psi * sin_psi, cs = cos_psi * sin_psi;
+    double cxx = cc * vxx + 2 * cs * vxy + ss * vyy;
+    double cyy = ss * vxx - 2 * cs * vxy + cc * vyy;
+    double cxy = (cc - ss) * vxy + cs * (vyy - vxx);
+    double m5 = md[5 * MP + m], m6 = md[6 * MP + m];
+    double c_rel = m5 * cos_psi + m6 * sin_psi;
+    double s_rel = m6 * cos_psi - m5 * sin_psi;
+    double ac = fabs(c_rel), as = fabs(s_rel);
+    double ah0 = md[7 * MP + m], ah1 = md[8 * MP + m];
+    double ext_x = ego_a + ah0 * ac + ah1 * as;
+    double ext_y = ego_b + ah0 * as + ah1 * ac;
+    if (fabs(mx) - ext_x < PRUNE_Z * sqrt(cxx) && fabs(my) - ext_y < PRUNE_Z * sqrt(cyy))
+        keep_pair(pb, trip, mx, my, cxx, cxy, cyy, c_rel, s_rel, ah0, ah1, md[9 * MP + m]);
+}
+
+#if RK_HAVE_AVX2
+/* prune_scalar for the modes m .. m + 3 (ok: their mode_ok flags) */
+__attribute__((target("avx2"))) static inline void prune4_avx2(
+    pair_batch *pb, int trip, const double *md, Py_ssize_t MP, Py_ssize_t m, const uint8_t *ok,
+    double px, double py, double cos_psi, double sin_psi, double ego_a, double ego_b) {
+    const __m256d absmask = _mm256_castsi256_pd(_mm256_set1_epi64x(0x7fffffffffffffffLL));
+    __m256d cp = _mm256_set1_pd(cos_psi), sp = _mm256_set1_pd(sin_psi);
+    __m256d nsp = _mm256_set1_pd(-sin_psi);
+    __m256d cc = _mm256_set1_pd(cos_psi * cos_psi), ss = _mm256_set1_pd(sin_psi * sin_psi);
+    double cs_ = cos_psi * sin_psi;
+    __m256d cs = _mm256_set1_pd(cs_), cs2 = _mm256_set1_pd(2 * cs_);
+    __m256d dx = _mm256_sub_pd(_mm256_loadu_pd(md + m), _mm256_set1_pd(px));
+    __m256d dy = _mm256_sub_pd(_mm256_loadu_pd(md + MP + m), _mm256_set1_pd(py));
+    __m256d mx = _mm256_add_pd(_mm256_mul_pd(cp, dx), _mm256_mul_pd(sp, dy));
+    __m256d my = _mm256_add_pd(_mm256_mul_pd(nsp, dx), _mm256_mul_pd(cp, dy));
+    __m256d vxx = _mm256_loadu_pd(md + 2 * MP + m), vyy = _mm256_loadu_pd(md + 3 * MP + m);
+    __m256d vxy = _mm256_loadu_pd(md + 4 * MP + m);
+    __m256d cxx = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(cc, vxx), _mm256_mul_pd(cs2, vxy)),
+                                _mm256_mul_pd(ss, vyy));
+    __m256d cyy = _mm256_add_pd(_mm256_sub_pd(_mm256_mul_pd(ss, vxx), _mm256_mul_pd(cs2, vxy)),
+                                _mm256_mul_pd(cc, vyy));
+    __m256d cxy = _mm256_add_pd(_mm256_mul_pd(_mm256_sub_pd(cc, ss), vxy),
+                                _mm256_mul_pd(cs, _mm256_sub_pd(vyy, vxx)));
+    __m256d m5 = _mm256_loadu_pd(md + 5 * MP + m), m6 = _mm256_loadu_pd(md + 6 * MP + m);
+    __m256d c_rel = _mm256_add_pd(_mm256_mul_pd(m5, cp), _mm256_mul_pd(m6, sp));
+    __m256d s_rel = _mm256_sub_pd(_mm256_mul_pd(m6, cp), _mm256_mul_pd(m5, sp));
+    __m256d ac = _mm256_and_pd(c_rel, absmask), as = _mm256_and_pd(s_rel, absmask);
+    __m256d ah0 = _mm256_loadu_pd(md + 7 * MP + m), ah1 = _mm256_loadu_pd(md + 8 * MP + m);
+    __m256d ext_x = _mm256_add_pd(_mm256_add_pd(_mm256_set1_pd(ego_a), _mm256_mul_pd(ah0, ac)),
+                                  _mm256_mul_pd(ah1, as));
+    __m256d ext_y = _mm256_add_pd(_mm256_add_pd(_mm256_set1_pd(ego_b), _mm256_mul_pd(ah0, as)),
+                                  _mm256_mul_pd(ah1, ac));
+    const __m256d z = _mm256_set1_pd(PRUNE_Z);
+    __m256d in_x = _mm256_cmp_pd(_mm256_sub_pd(_mm256_and_pd(mx, absmask), ext_x),
+                                 _mm256_mul_pd(z, _mm256_sqrt_pd(cxx)), _CMP_LT_OQ);
+    __m256d in_y = _mm256_cmp_pd(_mm256_sub_pd(_mm256_and_pd(my, absmask), ext_y),
+                                 _mm256_mul_pd(z, _mm256_sqrt_pd(cyy)), _CMP_LT_OQ);
+    int keep = _mm256_movemask_pd(_mm256_and_pd(in_x, in_y));
+    keep &= (ok[m] ? 1 : 0) | (ok[m + 1] ? 2 : 0) | (ok[m + 2] ? 4 : 0) | (ok[m + 3] ? 8 : 0);
+    if (!keep) return;
+    double v[9][4];
+    _mm256_storeu_pd(v[0], mx);
+    _mm256_storeu_pd(v[1], my);
+    _mm256_storeu_pd(v[2], cxx);
+    _mm256_storeu_pd(v[3], cxy);
+    _mm256_storeu_pd(v[4], cyy);
+    _mm256_storeu_pd(v[5], c_rel);
+    _mm256_storeu_pd(v[6], s_rel);
+    _mm256_storeu_pd(v[7], ah0);
+    _mm256_storeu_pd(v[8], ah1);
+    for (int l = 0; l < 4; l++)
+        if (keep & (1 << l))
+            keep_pair(pb, trip, v[0][l], v[1][l], v[2][l], v[3][l], v[4][l], v[5][l], v[6][l],
+                      v[7][l], v[8][l], md[9 * MP + m + l]);
+}
+#endif
+
 static void pcol_run(const pcol_args *a, pair_batch *pb, triple_list *tl, double *trig,
                      uint8_t *have) {
-    const Py_ssize_t T = a->T, M = a->M, st = a->st;
+    const Py_ssize_t T = a->T, MP = a->MP, st = a->st;
     pb->n = 0;
     tl->n = 0;
     for (Py_ssize_t r = 0; r < a->n_rows; r++) {
@@ -431,17 +562,26 @@ static void pcol_run(const pcol_args *a, pair_batch *pb, triple_list *tl, double
                 have[t] = 1;
             }
             double px = a->points[g], py = a->points[st + g];
-            for (Py_ssize_t m = 0; m < M; m++) {
-                if (!a->mode_ok[n * M + m]) continue;
-                Py_ssize_t col = (Py_ssize_t)((n * M + m) * T + t);
-                push_pair(pb, trip, a->mode_rows, a->nmt, col, px, py, trig[2 * t],
-                          trig[2 * t + 1], a->ego_a, a->ego_b);
+            const double *md = a->modes + (n * T + t) * 10 * MP;
+            const uint8_t *ok = a->mode_ok + n * MP;
+#if RK_HAVE_AVX2
+            if (a->simd) {
+                for (Py_ssize_t m = 0; m < MP; m += 4)
+                    prune4_avx2(pb, trip, md, MP, m, ok, px, py, trig[2 * t], trig[2 * t + 1],
+                                a->ego_a, a->ego_b);
+            } else
+#endif
+            {
+                for (Py_ssize_t m = 0; m < MP; m++)
+                    if (ok[m])
+                        prune_scalar(pb, trip, md, MP, m, px, py, trig[2 * t], trig[2 * t + 1],
+                                     a->ego_a, a->ego_b);
             }
             if (pb->n > before) {
                 tl->g[trip] = g;
                 tl->n = trip + 1;
             }
-            if (pb->n > BATCH - M || tl->n == BATCH) flush(pb, tl, a);
+            if (pb->n > BATCH - MP || tl->n == BATCH) flush(pb, tl, a);
         }
     }
     flush(pb, tl, a);
@@ -451,16 +591,16 @@ static PyObject *collision_log_free(PyObject *self, PyObject *args) {
     (void)self;
     PyObject *o[13];
     double ego_a, ego_b;
-    Py_ssize_t T, M;
+    Py_ssize_t T, MP;
     int simd;
     if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOddnnp", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
                           &o[6], &o[7], &o[8], &o[9], &o[10], &o[11], &o[12], &ego_a, &ego_b, &T,
-                          &M, &simd))
+                          &MP, &simd))
         return NULL;
     static const char kinds[13] = {'q', 'f', 'f', 'q', 'q', 'f', 'f', 'f', 'd', 'd', 'b', 'f', 'd'};
-    static const char *names[13] = {"rows",   "px",         "py",        "n_i",     "t_i",
-                                    "cx",     "cy",         "gate2",     "mode_rows",
-                                    "points", "mode_ok", "table",     "log_free"};
+    static const char *names[13] = {"rows", "px",     "py",      "n_i",   "t_i",
+                                    "cx",   "cy",     "gate2",   "modes", "points",
+                                    "mode_ok", "table", "log_free"};
     rk_buf b[13];
     memset(b, 0, sizeof(b));
     for (int i = 0; i < 13; i++)
@@ -479,8 +619,7 @@ static PyObject *collision_log_free(PyObject *self, PyObject *args) {
     a.cy = b[6].view.buf;
     a.gate2 = b[7].view.buf;
     a.K = rk_len(&b[3]);
-    a.mode_rows = b[8].view.buf;
-    a.nmt = rk_len(&b[8]) / 10;
+    a.modes = b[8].view.buf;
     a.points = b[9].view.buf;
     a.st = rk_len(&b[9]) / 3;
     a.mode_ok = b[10].view.buf;
@@ -489,18 +628,20 @@ static PyObject *collision_log_free(PyObject *self, PyObject *args) {
     a.ego_a = ego_a;
     a.ego_b = ego_b;
     a.T = T;
-    a.M = M;
+    a.MP = MP;
     a.simd = simd && rk_use_avx2();
     const char *bad = NULL;
-    Py_ssize_t n_agents = M > 0 ? rk_len(&b[10]) / M : 0;
-    if (T <= 0 || M <= 0 || M > BATCH / 2) bad = "T and M must be positive (M <= 256)";
-    else if (rk_len(&b[1]) != a.st || rk_len(&b[2]) != a.st || rk_len(&b[12]) != a.st)
+    Py_ssize_t n_agents = MP > 0 ? rk_len(&b[10]) / MP : 0;
+    if (T <= 0 || MP <= 0 || MP % 4 || MP > BATCH / 2)
+        bad = "T must be positive and MP a positive multiple of 4 (<= 256)";
+    else if (rk_len(&b[1]) != a.st || rk_len(&b[2]) != a.st || rk_len(&b[12]) != a.st ||
+             rk_len(&b[9]) != 3 * a.st)
         bad = "px, py and log_free must have S * T entries (points (3, S * T))";
     else if (rk_len(&b[4]) != a.K || rk_len(&b[5]) != a.K || rk_len(&b[6]) != a.K ||
              rk_len(&b[7]) != a.K)
         bad = "n_i, t_i, cx, cy and gate2 must have the same length";
-    else if (rk_len(&b[8]) != 10 * n_agents * M * T || rk_len(&b[10]) != n_agents * M)
-        bad = "mode_rows must be (10, N * M * T) and mode_ok (N, M)";
+    else if (rk_len(&b[8]) != n_agents * T * 10 * MP || rk_len(&b[10]) != n_agents * MP)
+        bad = "modes must be (N, T, 10, MP) and mode_ok (N, MP)";
     else if (rk_len(&b[11]) != WEDGE_NH * WEDGE_NW)
         bad = "table must be the (NH, NW) table of Owen's T (measurements.wedge_table)";
     for (Py_ssize_t r = 0; !bad && r < a.n_rows; r++)
@@ -886,8 +1027,8 @@ static PyObject *cpu_features(PyObject *self, PyObject *noargs) {
 
 static PyMethodDef methods[] = {
     {"collision_log_free", collision_log_free, METH_VARARGS,
-     "collision_log_free(rows, px, py, n_i, t_i, cx, cy, gate2, mode_rows, points, mode_ok, "
-     "table, log_free, ego_a, ego_b, T, M, simd): add log(1 - P_agent) of every gated (sample, "
+     "collision_log_free(rows, px, py, n_i, t_i, cx, cy, gate2, modes, points, mode_ok, "
+     "table, log_free, ego_a, ego_b, T, MP, simd): add log(1 - P_agent) of every gated (sample, "
      "step, agent) triple of the given sample rows to log_free, in place."},
     {"reference_distance_line", reference_distance_line, METH_VARARGS,
      "reference_distance_line(line_xy, heading, curvature, route_index, xy, s, best, spacing, "

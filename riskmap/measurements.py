@@ -512,18 +512,27 @@ class CollisionSetup:
     ego_half: tuple[float, float]
 
     def __post_init__(self) -> None:
-        # the compiled kernel's arguments, contiguous and typed once per setup
+        # the compiled kernel's arguments, contiguous and typed once per setup: the mode rows
+        # as (N, T, 10, MP), the modes of one (agent, step) side by side and padded to a
+        # multiple of 4 (copies of mode 0, never integrated)
+        N, M = self.mode_ok.shape
+        MP = -(-M // 4) * 4
+        modes = self.mode_rows.reshape(10, N, M, self.T).transpose(1, 3, 0, 2)
+        modes = np.concatenate((modes, np.repeat(modes[..., :1], MP - M, axis=-1)), axis=-1)
+        ok = np.zeros((N, MP), dtype=np.uint8)
+        ok[:, :M] = self.mode_ok
         self._c_args = (
             np.ascontiguousarray(self.n_i, dtype=np.int64),
             np.ascontiguousarray(self.t_i, dtype=np.int64),
             np.ascontiguousarray(self.c[:, 0]),
             np.ascontiguousarray(self.c[:, 1]),
             np.ascontiguousarray(self.gate2),
-            self.mode_rows,
+            np.ascontiguousarray(modes),
             np.ascontiguousarray(self.points),
-            np.ascontiguousarray(self.mode_ok, dtype=np.uint8),
+            ok,
             np.ascontiguousarray(wedge_table()),
         )
+        self._c_modes = MP
 
     @classmethod
     def build(
@@ -608,7 +617,7 @@ class CollisionSetup:
         if ext is not None:
             ext.collision_log_free(
                 rows, self.px, self.py, *self._c_args, out, self.ego_half[0], self.ego_half[1],
-                self.T, self.mode_ok.shape[1], _kernels.simd(),
+                self.T, self._c_modes, _kernels.simd(),
             )  # fmt: skip
             return out
         xy, T, M = self.xy, self.T, self.mode_ok.shape[1]

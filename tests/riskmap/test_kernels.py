@@ -249,7 +249,7 @@ def test_kernels_refuse_bad_arguments(ext: ModuleType) -> None:
     setup = meas.CollisionSetup.build(sc.ctx, sc.pred, lat, lat.feasible)
     assert setup is not None
     out = np.zeros(setup.S * setup.T)
-    tail = (setup.ego_half[0], setup.ego_half[1], setup.T, setup.mode_ok.shape[1], True)
+    tail = (setup.ego_half[0], setup.ego_half[1], setup.T, setup._c_modes, True)
     with pytest.raises(ValueError, match="row index"):
         ext.collision_log_free(
             np.array([lat.count]), setup.px, setup.py, *setup._c_args, out, *tail
