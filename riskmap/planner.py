@@ -298,8 +298,12 @@ def plan_trajectory(
     w_col = params.per_step()[2]
     # the rounds estimate a sample's cost as bound + mean(w_col P_col); evaluated in another
     # order it is off by rounding only, far below 1e-9 of the magnitudes summed
-    scale = np.abs(costs.channel_risk).sum(axis=-1).mean(axis=1) + np.abs(costs.smooth)
-    scale += np.abs(costs.speed)
+    beta = params.per_step()[0]
+    if params.form == "risk" and np.all(beta >= 0.0):  # every risk term >= 0: risk sums them
+        scale = np.abs(costs.risk) + np.abs(costs.smooth) + np.abs(costs.speed)
+    else:
+        scale = np.abs(costs.channel_risk).sum(axis=-1).mean(axis=1) + np.abs(costs.smooth)
+        scale += np.abs(costs.speed)
     evaluated = np.zeros(lat.count, dtype=bool)
     best_hi, pos, size = np.inf, 0, LAZY_FIRST_BATCH  # best_hi: above the best valid cost
     while pos < len(order) and not best_hi < bound[order[pos]]:
