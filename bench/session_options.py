@@ -4,11 +4,10 @@ The service's inference stage (``service.adapters``) is the feature build plus o
 predictor graph and one of the risk heads. This script builds the predictor's feeds from every
 AV2 frame with history (``../shared/data``; random frames of the same sizes where absent), then
 times ``session.run`` for several session-option variants, one call of each in turn per round
-(so that the machine's load weighs on all alike): the service's options
+(rotating which goes first, so that the machine's load weighs on all alike): the service's options
 (``service.runtime.predictor_session_options``), the options before #19 (threads and the
 sequential mode only), the basic / extended graph optimisation levels, the memory arena or
-memory patterns off, and 2 intra-op threads without spinning (the service's options) and with it
-(before #19). Outputs are checked
+memory patterns off, and 2 intra-op threads with and without spinning. Outputs are checked
 against the first variant's (max |diff|).
 
 Usage::
@@ -54,6 +53,13 @@ def before(threads: int) -> ort.SessionOptions:
     return o
 
 
+def no_spinning(threads: int) -> ort.SessionOptions:
+    """The service's options with the intra-op pool's spinning off."""
+    o = predictor_session_options(ort, threads)
+    o.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return o
+
+
 def variant(threads: int, **changes: Any) -> Callable[[], ort.SessionOptions]:
     """The service's options with some attributes changed."""
 
@@ -77,8 +83,8 @@ VARIANTS: dict[str, Callable[[], ort.SessionOptions]] = {
     ),
     "no memory arena": variant(1, enable_cpu_mem_arena=False),
     "no memory patterns": variant(1, enable_mem_pattern=False),
-    "2 threads, no spinning": variant(2),
-    "2 threads, spinning (before #19)": lambda: before(2),
+    "2 threads": variant(2),
+    "2 threads, no spinning": lambda: no_spinning(2),
 }
 
 
@@ -127,20 +133,19 @@ def main(argv: list[str] | None = None) -> int:
     times: dict[str, list[float]] = {name: [] for name in sessions}
     diff = dict.fromkeys(sessions, 0.0)
     load_start = os.getloadavg()
+    names = list(sessions)
     for i in range(args.warmup + args.runs):
         f = feeds[i % len(feeds)]
-        ref = None
-        for name, sess in sessions.items():
+        outs = {}
+        for name in names[i % len(names) :] + names[: i % len(names)]:  # no favoured place
             t0 = time.perf_counter()
-            out = sess.run(OUTPUTS, f)
-            dt = (time.perf_counter() - t0) * 1e3
-            if ref is None:
-                ref = out
-            else:
-                d = max(float(np.max(np.abs(a - b))) for a, b in zip(ref, out, strict=True))
-                diff[name] = max(diff[name], d)
+            outs[name] = sessions[name].run(OUTPUTS, f)
             if i >= args.warmup:
-                times[name].append(dt)
+                times[name].append((time.perf_counter() - t0) * 1e3)
+        ref = outs[names[0]]
+        for name, out in outs.items():
+            d = max(float(np.max(np.abs(a - b))) for a, b in zip(ref, out, strict=True))
+            diff[name] = max(diff[name], d)
     rows = []
     for name, ts in times.items():
         a = np.asarray(ts)

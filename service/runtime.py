@@ -317,11 +317,11 @@ class OnnxModel:
 
 
 def predictor_session_options(ort: Any, threads: int) -> Any:
-    """onnxruntime session options of the model's graphs (measured in ``bench/model.py`` and
-    ``docs/results.md``): every graph optimisation, one sequential stream, ``threads`` intra-op
-    threads (one per worker by default: a second thread ran 2x slower on the shared 2 cores),
-    the memory arena and memory patterns on (buffers reused across runs), and with several
-    threads no spinning (idle pool threads would take the planner's core)."""
+    """onnxruntime session options of the model's graphs: every graph optimisation, one
+    sequential stream, ``threads`` intra-op threads (one per worker by default), the memory
+    arena and memory patterns on (buffers reused across runs). ``bench/session_options.py``
+    compares the alternatives on the AV2 frames (``docs/results.md``): none ran measurably
+    faster, and a second thread ran slower on the shared 2 cores."""
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.intra_op_num_threads = threads
@@ -329,8 +329,6 @@ def predictor_session_options(ort: Any, threads: int) -> Any:
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.enable_cpu_mem_arena = True
     opts.enable_mem_pattern = True
-    if threads > 1:
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return opts
 
 
