@@ -29,6 +29,7 @@ from riskmap.contract import (
     parse_request,
 )
 from riskmap.errors import RequestError
+from riskmap.estimation import MotionFitConfig, fit_motion
 from riskmap.geometry.polygon import enclosing_polygon
 from riskmap.geometry.polyline import DEDUPE_EPS, ReferenceLine, arc_length
 from riskmap.geometry.se2 import SE2, wrap_angle
@@ -39,6 +40,7 @@ HISTORY_T: NDArrayF64 = np.round(np.arange(-(HISTORY_STEPS - 1), 1) * DT, 10)  #
 MAX_GAP_S = 0.15
 SNAP_S = 0.05
 DEFAULT_SPEED_LIMIT = 13.9  # m/s (50 km/h) where a route line has none
+MOTION_FIT = MotionFitConfig()
 
 
 @dataclass(frozen=True)
@@ -133,8 +135,9 @@ class DrivingContext:
         pose: ego pose at t = 0 in the map frame (ego -> map).
         ego_states: (16, 5) [x, y, yaw, vx, vy] on ``HISTORY_T``; ego_mask (16,) bool.
         ego_size: (2,) [length, width].
-        ego_speed, ego_accel, ego_yaw_rate: the current state (m/s, m/s^2, rad/s), the last two
-            estimated from the history by finite differences (0 where it is too short).
+        ego_speed, ego_accel, ego_yaw_rate: the current motion (m/s, m/s^2, rad/s), fitted over
+            the history rows (:func:`riskmap.estimation.fit_motion`: robust to a velocity
+            report half a step late and to noise; 0 acceleration and yaw rate with one row).
         agent_ids: N ids; agent_states (N, 16, 5); agent_mask (N, 16); agent_types (N,) int codes
             of ``AGENT_TYPES``; agent_sizes (N, 2) [length, width].
         routes: R reference lines (current lane first), route_ids, route_speed_limits (R,) m/s
@@ -219,15 +222,8 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
 
     ego_states, ego_mask = resample_rows(ego_rows)
     ego_states = _transform_states(ego_states, ego_mask, pose)
-    speed = float(np.hypot(*ego_states[-1, 3:5]))
-    ego_accel, ego_yaw_rate = 0.0, 0.0
-    if ego_mask[-2] and ego_mask[-1]:
-        v_prev = float(np.hypot(*ego_states[-2, 3:5]))
-        ego_accel = float(np.clip((speed - v_prev) / DT, -10.0, 10.0))
-        ego_yaw_rate = float(np.clip(wrap_angle(ego_states[-1, 2] - ego_states[-2, 2]) / DT, -2, 2))
-    if ego_mask[-3] and ego_mask[-1]:  # a longer baseline is less noisy
-        v_prev2 = float(np.hypot(*ego_states[-3, 3:5]))
-        ego_accel = float(np.clip((speed - v_prev2) / (2 * DT), -10.0, 10.0))
+    motion = fit_motion(HISTORY_T, ego_states, ego_mask, MOTION_FIT)
+    speed, ego_accel, ego_yaw_rate = motion.speed, motion.accel, motion.yaw_rate
 
     # --- agents, nearest first if clipped
     agents = req.agents

@@ -29,6 +29,7 @@ from riskmap.context import DrivingContext
 from riskmap.contract import DT, TRAJECTORY_STEPS
 from riskmap.geometry.polyline import ReferenceLine
 from riskmap.geometry.se2 import wrap_angle
+from riskmap.lowspeed import LOW_SPEED, lowspeed_states
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
 HORIZON_S = 3.0
@@ -44,6 +45,17 @@ class LatticeConfig:
     speed_down: float = 8.0  # m/s below the current speed (clipped at 0)
     speed_up: float = 5.0  # m/s above the current speed
     stop_times: tuple[float, ...] = (1.0, 1.5, 2.0, 2.5)  # s, standstill reached then held
+    # s, when speed profiles reach their end speed (then held): a shorter one gives the first
+    # cycle of a plan the authority to change the acceleration it starts from (only that
+    # cycle is executed before the next plan)
+    speed_times: tuple[float, ...] = (1.5, 3.0)
+    low_speed: float = LOW_SPEED  # m/s: below it, paths in the plane (riskmap.lowspeed)
+    path_heading: float = 0.6  # rad: a line this far from the ego's heading gets paths too
+    # below this speed every profile that ends at standstill stops within ~0.2 s (at most
+    # snap_decel): replanning a fresh 1-3 s stop each cycle and executing 0.1 s of it would
+    # otherwise creep on for ever at a decaying speed
+    snap_speed: float = 0.5  # m/s
+    snap_decel: float = 1.5  # m/s^2
     max_curvature: float = 0.25  # 1/m, checked where v > 1 m/s
     max_accel: float = 4.0  # m/s^2
     min_accel: float = -8.0  # m/s^2
@@ -298,14 +310,27 @@ def sample_lattice(
     lat_now = abs(v0 * ctx.ego_yaw_rate)
     max_lat = max(cfg.max_lateral_accel, 1.1 * lat_now)
     max_curv = max(cfg.max_curvature, 1.1 * abs(ctx.ego_yaw_rate) / v0 if v0 > 1.0 else 0.0)
+    limits = (max_curv, max_lat)
     n_d, n_long = grid_sizes(num_samples, len(ctx.routes), cfg)
     n_stop = len(cfg.stop_times)
     n_speed = n_long - n_stop
     v_lo, v_hi = max(0.0, v0 - cfg.speed_down), v0 + cfg.speed_up
-    speeds = np.linspace(v_lo, v_hi, n_speed)
+    n_times = len(cfg.speed_times)
+    per_time = max(2, round(n_speed / n_times))
+    speeds = np.tile(np.linspace(v_lo, v_hi, per_time), n_times)
+    n_speed = len(speeds)
+    n_long = n_speed + n_stop
     v_end = np.concatenate((speeds, np.zeros(n_stop)))
-    t_end = np.concatenate((np.full(n_speed, HORIZON_S), np.asarray(cfg.stop_times)))
+    speed_t = np.repeat(np.asarray(cfg.speed_times, dtype=np.float64), per_time)
+    t_end = np.concatenate((speed_t, np.asarray(cfg.stop_times)))  # longitudinal end times
+    # lateral motion ends at the horizon, or with a stop (a stopped car does not slide)
+    t_lat = np.concatenate((np.full(n_speed, HORIZON_S), np.asarray(cfg.stop_times)))
     stop_time = np.concatenate((np.full(n_speed, np.nan), np.asarray(cfg.stop_times)))
+    if v0 < cfg.snap_speed:  # creep-free stops: everything that ends stopped stops now
+        quick = max(2 * DT, 1.5 * v0 / cfg.snap_decel)  # a quartic stop peaks at 1.5 v0 / T
+        stops = v_end == 0.0
+        t_end, t_lat = np.where(stops, quick, t_end), np.where(stops, quick, t_lat)
+        stop_time = np.where(np.isnan(stop_time), np.nan, quick)
     offsets = np.linspace(-cfg.lateral_range, cfg.lateral_range, n_d)
     t = T_GRID
 
@@ -313,28 +338,123 @@ def sample_lattice(
     powers = np.arange(5)
     t_eval = np.minimum(t[None, :], t_end[:, None])  # (n_long, 31)
     tp = t_eval[..., None] ** powers  # (n_long, 31, 5)
-    held = t[None, :] > t_end[:, None]  # stopping profiles hold their end state after t_end
+    held = t[None, :] > t_end[:, None]  # every profile holds its end speed after t_end
+    run_on = np.where(held, v_end[:, None] * (t[None, :] - t_end[:, None]), 0.0)  # (n_long, 31)
+    profiles = (v_end, t_end, t_lat, stop_time, tp, held, run_on)
+    # a line is sampled with paths in the plane at low speed, or when the ego's heading is too
+    # far from the line's for the Frenet decoupling (riskmap.lowspeed); otherwise in Frenet
+    low = [v0 < cfg.low_speed or heading_offset(ref) > cfg.path_heading for ref in ctx.routes]
+    groups = [
+        (idx, fn)
+        for idx, fn in (
+            ([r for r, x in enumerate(low) if not x], _frenet_lattice),
+            ([r for r, x in enumerate(low) if x], _lowspeed_lattice),
+        )
+        if idx
+    ]
+    parts = [
+        fn(ctx, [ctx.routes[r] for r in idx], cfg, a0, offsets, profiles, n_d, n_long, limits)
+        for idx, fn in groups
+    ]
+    if len(parts) == 1:
+        return parts[0]
+    return _merge_lines(parts, [idx for idx, _ in groups], n_d * n_long)
+
+
+def heading_offset(ref: ReferenceLine) -> float:
+    """|angle| between the ego's heading (+x of the ego frame) and ``ref`` at the ego's
+    projection onto it, rad."""
+    s0, _ = ref.origin_frenet
+    _, _, th, _ = ref.interpolate(np.array([s0]))
+    return float(abs(wrap_angle(th[0])))
+
+
+def _merge_lines(parts: list[Lattice], lines: list[list[int]], per_line: int) -> Lattice:
+    """Lattices of disjoint groups of route lines (``lines[g]``: the route indices of group g,
+    its samples line-major) as one lattice in the documented order (route-major)."""
+    R = sum(len(x) for x in lines)
+    order = np.empty(R * per_line, dtype=np.int64)
+    offset = 0
+    for idx in lines:
+        for k, r in enumerate(idx):
+            order[r * per_line : (r + 1) * per_line] = offset + k * per_line + np.arange(per_line)
+        offset += len(idx) * per_line
+    fields = {}
+    for name in Lattice.__dataclass_fields__:
+        if name == "grid":
+            continue
+        if name == "route_index":
+            merged = np.concatenate(
+                [np.asarray(idx)[p.route_index] for p, idx in zip(parts, lines, strict=True)]
+            )
+        else:
+            merged = np.concatenate([getattr(p, name) for p in parts])
+        fields[name] = merged[order]
+    return Lattice(**fields, grid=parts[0].grid)
+
+
+def _jerk_and_excess(
+    v: NDArrayF64,
+    a: NDArrayF64,
+    curv: NDArrayF64,
+    cfg: LatticeConfig,
+    max_curv: float,
+    max_lat: float,
+    moving_speed: float,
+) -> tuple[NDArrayF64, NDArrayF64]:
+    """Jerk (S, 31) m/s^3 and the largest relative excess (S,) over the kinematic limits
+    (<= 0: within all of them) of samples with speed ``v``, acceleration ``a`` (S, 31) and
+    curvature ``curv`` (S, 31) 1/m; the curvature limit counts only where the speed exceeds
+    ``moving_speed`` m/s."""
+    jerk = np.empty_like(a)
+    jerk[:, 1:] = np.diff(a, axis=1) / DT
+    jerk[:, 0] = jerk[:, 1]
+    moving = v[:, 1:] > moving_speed
+    ratios = np.stack(
+        (
+            np.where(moving, np.abs(curv[:, 1:]) / max_curv, 0.0),
+            a[:, 1:] / cfg.max_accel,
+            a[:, 1:] / cfg.min_accel,
+            v[:, 1:] ** 2 * np.abs(curv[:, 1:]) / max_lat,
+        ),
+        axis=-1,
+    )
+    return jerk, np.max(ratios, axis=(1, 2)) - 1.0
+
+
+def _frenet_lattice(
+    ctx: DrivingContext,
+    refs: list[ReferenceLine],
+    cfg: LatticeConfig,
+    a0: float,
+    offsets: NDArrayF64,
+    profiles: tuple[NDArrayF64, ...],
+    n_d: int,
+    n_long: int,
+    limits: tuple[float, float],
+) -> Lattice:
+    """The Frenet lattice on ``refs`` (Werling et al.; module docstring): lateral quintics in
+    time on each line times the longitudinal ``profiles``; route indices 0 .. len(refs) - 1."""
+    v_end, t_end, t_lat, stop_time, tp, held, run_on = profiles
+    max_curv, max_lat = limits
+    v0, t = ctx.ego_speed, T_GRID
     # per line: the Frenet profiles and the reference state along s (R, [n_d,] n_long, 31);
     # everything after is elementwise and runs over all lines at once
-    R, m = len(ctx.routes), len(t)
+    R, m = len(refs), len(t)
     lat_prof = np.empty((3, R, n_d, n_long, m))  # d, d_dot, d_ddot
     lon_prof = np.empty((3, R, n_long, m))  # s, s_dot, s_ddot
     ref_state = np.empty((4, R, n_long, m))  # x_r, y_r, heading, curvature
     offs_all = np.empty((R, n_d))
-    for r, ref in enumerate(ctx.routes):
+    for r, ref in enumerate(refs):
         s0, sd0, sdd0, d0, dd0, ddd0 = frenet_start(ref, v0, a0, ctx.ego_yaw_rate)
         offs = offsets.copy()
         if abs(d0) <= cfg.lateral_range:  # keeping the current offset is always a sample
             offs[np.argmin(np.abs(offs - d0))] = d0
         offs_all[r] = offs
-        lat_prof[:, r] = lateral_profiles(d0, dd0, ddd0, offs, t_end)  # (n_d, n_long, 31)
-        lon = quartic_coefficients(s0, sd0, sdd0, v_end, t_end)
-        s = np.einsum("lmk,lk->lm", tp, lon)
-        s_d = np.einsum("lmk,lk->lm", tp[..., :4], lon[:, 1:] * powers[1:])
-        s_dd = np.einsum("lmk,lk->lm", tp[..., :3], lon[:, 2:] * powers[2:] * (powers[2:] - 1))
-        lon_prof[:, r] = s, np.where(held, 0.0, s_d), np.where(held, 0.0, s_dd)
+        lat_prof[:, r] = lateral_profiles(d0, dd0, ddd0, offs, t_lat)  # (n_d, n_long, 31)
+        lon_prof[:, r] = _longitudinal(s0, sd0, sdd0, v_end, t_end, tp, held, run_on)
         # the reference line is read once per longitudinal profile (s does not depend on i)
-        ref_state[:, r] = ref.interpolate(s)  # (n_long, 31)
+        ref_state[:, r] = ref.interpolate(lon_prof[0, r])  # (n_long, 31)
     # all pairs (line r, lateral i, longitudinal j): (R, n_d, n_long, 31), flattened to
     # (R * n_d * n_long, 31) in the documented sample order
     count = R * n_d * n_long
@@ -363,26 +483,7 @@ def sample_lattice(
     )
     ss_d = np.broadcast_to(lon_prof[1][:, None], shape).reshape(-1, m)
     th_all = np.broadcast_to(th, shape).reshape(-1, m)
-    jerk = np.empty_like(a)
-    jerk[:, 1:] = np.diff(a, axis=1) / DT
-    jerk[:, 0] = jerk[:, 1]
-    moving = v[:, 1:] > 1.0
-    # the largest relative excess over the kinematic limits (<= 0: within all of them)
-    excess = (
-        np.max(
-            np.stack(
-                (
-                    np.where(moving, np.abs(curv[:, 1:]) / max_curv, 0.0),
-                    a[:, 1:] / cfg.max_accel,
-                    a[:, 1:] / cfg.min_accel,
-                    v[:, 1:] ** 2 * np.abs(curv[:, 1:]) / max_lat,
-                ),
-                axis=-1,
-            ),
-            axis=(1, 2),
-        )
-        - 1.0
-    )
+    jerk, excess = _jerk_and_excess(v, a, curv, cfg, max_curv, max_lat, moving_speed=1.0)
     direction_ok = np.all(ss_d[:, 1:] >= -0.2, axis=1) & np.all(
         (v[:, 1:] < 0.01) | (np.abs(wrap_angle(yaw[:, 1:] - th_all[:, 1:])) <= cfg.max_heading_dev),
         axis=1,
@@ -415,6 +516,83 @@ def _sample_labels(
         "excess": excess,
         "grid": (n_d, n_long),
     }
+
+
+def _longitudinal(
+    s0: float,
+    v0: float,
+    a0: float,
+    v_end: NDArrayF64,
+    t_end: NDArrayF64,
+    tp: NDArrayF64,
+    held: NDArrayF64,
+    run_on: NDArrayF64,
+) -> NDArrayF64:
+    """Quartic longitudinal profiles from (s0, v0, a0) to (v_end, 0) at t_end, then held at
+    v_end: (3, n_long, 31) [s, s_dot, s_ddot] on ``T_GRID`` (m, m/s, m/s^2). ``tp`` (n_long,
+    31, 5) are the powers of min(t, t_end), ``held`` (n_long, 31) where t > t_end, ``run_on``
+    (n_long, 31) the distance covered at v_end since t_end."""
+    powers = np.arange(5)
+    lon = quartic_coefficients(s0, v0, a0, v_end, t_end)
+    s = np.einsum("lmk,lk->lm", tp, lon) + run_on
+    s_d = np.einsum("lmk,lk->lm", tp[..., :4], lon[:, 1:] * powers[1:])
+    s_dd = np.einsum("lmk,lk->lm", tp[..., :3], lon[:, 2:] * powers[2:] * (powers[2:] - 1))
+    return np.stack((s, np.where(held, v_end[:, None], s_d), np.where(held, 0.0, s_dd)))
+
+
+def _lowspeed_lattice(
+    ctx: DrivingContext,
+    refs: list[ReferenceLine],
+    cfg: LatticeConfig,
+    a0: float,
+    offsets: NDArrayF64,
+    profiles: tuple[NDArrayF64, ...],
+    n_d: int,
+    n_long: int,
+    limits: tuple[float, float],
+) -> Lattice:
+    """Paths in the plane on ``refs`` (below ``cfg.low_speed``, or lines far from the ego's
+    heading): every (line, offset, profile) a path from the ego's pose into the line
+    (:mod:`riskmap.lowspeed`), travelled with the longitudinal profile in arc length; route
+    indices 0 .. len(refs) - 1. Same sizes and order as the Frenet lattice; the
+    kinematic limits apply at every moving point (curvature included: a path is steered at
+    any speed), and the heading limit does not (the motion is along the heading by
+    construction)."""
+    v_end, t_end, _, stop_time, tp, held, run_on = profiles
+    max_curv, max_lat = limits
+    t, v0 = T_GRID, ctx.ego_speed
+    ell, ell_d, ell_dd = _longitudinal(0.0, v0, a0, v_end, t_end, tp, held, run_on)
+    k0 = ctx.ego_yaw_rate / v0 if v0 > 0.5 else 0.0
+    R, m = len(refs), len(t)
+    per = n_d * n_long
+    xy, yaw, curv, ss, dd = (np.empty((R * per, m, 2)), *(np.empty((R * per, m)) for _ in range(4)))
+    offs_all = np.empty((R, n_d))
+    for r, ref in enumerate(refs):
+        _, d0 = ref.origin_frenet
+        offs = offsets.copy()
+        if abs(d0) <= cfg.lateral_range:  # keeping the current offset is always a sample
+            offs[np.argmin(np.abs(offs - d0))] = d0
+        offs_all[r] = offs
+        rows = slice(r * per, (r + 1) * per)
+        xy[rows], yaw[rows], curv[rows], ss[rows], dd[rows] = lowspeed_states(ref, offs, ell, k0)
+    v = np.broadcast_to(ell_d, (R * n_d, n_long, m)).reshape(-1, m)
+    a = np.broadcast_to(ell_dd, (R * n_d, n_long, m)).reshape(-1, m)
+    jerk, excess = _jerk_and_excess(v, a, curv, cfg, max_curv, max_lat, moving_speed=0.01)
+    # a car moves along its heading and turns no faster than its curvature allows: a path
+    # that doubles back (a cusp between two points) or slides is never taken
+    step = np.diff(xy, axis=1)  # (S, 30, 2)
+    dist = np.hypot(step[..., 0], step[..., 1])
+    turn = np.abs(wrap_angle(np.diff(yaw, axis=1)))
+    mid = yaw[:, :-1] + 0.5 * wrap_angle(np.diff(yaw, axis=1))
+    slide = np.abs(wrap_angle(np.arctan2(step[..., 1], step[..., 0]) - mid))
+    along = np.all((dist < 1e-3) | ((slide < 0.3) & (turn <= max_curv * dist * 1.2 + 1e-3)), axis=1)
+    ok = np.all(v[:, 1:] >= -0.2, axis=1) & along  # never reversing, sliding or doubling back
+    excess = np.where(ok, excess, np.inf)
+    return Lattice(
+        xy=xy, yaw=yaw, v=np.ascontiguousarray(v), a=np.ascontiguousarray(a), curvature=curv,
+        jerk=jerk, s=ss, d=dd,
+        **_sample_labels(R, n_d, n_long, offs_all, v_end, stop_time, excess),
+    )  # fmt: skip
 
 
 def trajectory_lattice(ctx: DrivingContext, future: NDArrayF64) -> Lattice:

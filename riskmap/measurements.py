@@ -10,7 +10,8 @@ For S lattice samples and T = 30 steps:
 - ``d_tl`` (S, T) m: signed distance from the ego's front to the stop line of a red or yellow
   light on the sample's way, positive before the line and negative once crossed; ``D_TL_NONE``
   where no such line is on the way. "On the way": the front point's projection falls within the
-  stop line (extended by ``STOP_LINE_MARGIN`` each side) and the sample has not passed beside it.
+  stop line (extended at each end by the ego's half width less ``STOP_LINE_OVERLAP_M``, at
+  least ``STOP_LINE_MARGIN``) and the sample has not passed beside it.
 - ``p_col`` (S, T): probability that the ego box overlaps any agent's box at that step, under
   the agents' predicted SeqMVN mixtures (both footprints counted exactly: the set of agent
   centres that collide is the Minkowski sum of the two boxes, an octagon, and the Gaussian mass
@@ -38,14 +39,35 @@ from riskmap.types import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayInt
 
 D_SDF_MAX = 3.0  # m (the hand-set risk there is 2 * exp(-6) = 0.005)
 D_TL_NONE = 100.0  # m
-STOP_LINE_MARGIN = 0.5  # m
+STOP_LINE_MARGIN = 0.5  # m: the least a line is extended at each end
+# A line's ends are extended by the ego's half width less this overlap (at least by
+# STOP_LINE_MARGIN): a front whose edge still overlaps the line by this much crosses it. Measured
+# from the front's centre only, a braking plan could slip past the end of a short (one-lane)
+# line by drifting to the lane edge (found by the kinematic loop with noisy positions).
+STOP_LINE_OVERLAP_M = 0.2
 STOP_LINE_MIN_FACING = 0.5  # cos of the largest angle between the ego heading and a line normal
 BLOCK_ELEMENTS = 1 << 21  # elements per block of a gate's temporaries (8 MB of float32)
 PAIR_BLOCK = 1 << 12  # (sample, step, agent) triples integrated per block (x modes): 4096
 # (<= 24576 pairs) ran 26 % faster than 32768 in numpy (smaller temporaries), same values
 GATE_SIGMAS = 3.5  # agent Gaussians are ignored beyond this many sigmas from the footprint
 RED, YELLOW = 0, 1  # LIGHT_STATES codes
-STOP_DECEL = {RED: 6.0, YELLOW: 3.0}  # m/s^2: a line is binding when the ego can stop before it
+# When a red or yellow stop line binds (crossing it is a hard constraint): a red line while the
+# ego can still stop before it braking as hard as it may in an emergency (EMERGENCY_DECEL, reached
+# at EMERGENCY_JERK after one cycle of latency, from its current acceleration); a yellow line
+# while it can stop comfortably (COMFORT_DECEL, the yellow dilemma zone being where it cannot)
+EMERGENCY_DECEL = 8.0  # m/s^2
+EMERGENCY_JERK = 20.0  # m/s^3
+COMFORT_DECEL = 3.0  # m/s^2
+# a binding line allows only samples that leave a stop no harder than the one possible now (or
+# than COMFORT_DECEL, whichever is more, with this much slack): braking that has begun is never
+# given up for a later, harder stop, and a stop that can be comfortable stays comfortable
+STOP_DECEL_SLACK = 1.0
+# an ego that has (nearly) stopped for a binding line holds: below STOP_HOLD_SPEED and within
+# STOP_HOLD_M of the buffer, samples may not speed up and must end the horizon stopped (a
+# replanned creep each cycle, and a speed estimate that drifts at standstill, would otherwise
+# edge it onto the line)
+STOP_HOLD_SPEED = 1.0  # m/s
+STOP_HOLD_M = 5.0  # m
 # a binding line excludes samples whose front comes nearer than this (or, for an ego already
 # nearer, that move its front on by more than STOP_LINE_CREEP_M): a stopped ego waits short of
 # the line instead of creeping onto it cycle after cycle
@@ -60,7 +82,10 @@ FOLLOW_AGENT_DECEL = 8.0  # m/s^2
 FOLLOW_MIN_GAP_M = 1.0
 FOLLOW_MODE_PROB = 0.15
 FOLLOW_LATERAL_MARGIN_M = 0.3
-FOLLOW_MIN_SPEED = 0.5  # m/s: a sample that ends slower than this (stopped) is never held
+# the gap never needs to be less than this (a stop behind a standing car ends this far back);
+# only samples that stand still (move less than FOLLOW_STAND_M) are never held
+FOLLOW_STANDSTILL_GAP_M = 2.0
+FOLLOW_STAND_M = 0.05
 FOLLOW_BRAKING_WINDOW_S = 0.5  # s of history behind an agent's observed deceleration
 FOLLOW_BRAKING_MIN = 0.5  # m/s^2: slower changes of speed are not extrapolated
 PRUNE_Z = 3.3  # a mode this many of its sigmas outside the octagon's bounding box holds < 5e-4
@@ -181,35 +206,44 @@ def obstacle_distance(
     return out
 
 
-def light_distance(
-    ctx: DrivingContext, xy: NDArrayF64, yaw: NDArrayF64, speed: NDArrayF64
-) -> tuple[NDArrayF64, NDArrayBool]:
-    """d_tl (S, T) and crosses (S,): stop lines of red/yellow lights on each sample's way.
-
-    The line's positive side faces an ego approaching along its heading (+x); lines behind the
-    ego's front at t = 0, or turned more than 60 degrees from facing it, are ignored. A line binds
-    (its crossing
-    is a hard constraint) when the ego can stop before it at ``STOP_DECEL`` for its colour;
-    ``crosses`` is True for samples that cross a binding line, bring the front within
-    ``STOP_LINE_BUFFER_M`` of it (an ego already that near: move the front on by more than
-    ``STOP_LINE_CREEP_M``), or end closer to that buffer than they can stop from their final
-    speed (committing the next cycle to a violation). The buffer keeps a stopped ego from
-    creeping onto the line over many cycles (each replanned stop covers a little ground) and
-    absorbs centimetres of disagreement between the planner's box and the vehicle's.
+def emergency_stop_distance(speed: float, accel: float) -> float:
+    """Distance (m) in which the ego stops braking as hard as it may: one cycle (``DT``) at its
+    current acceleration, then a ramp at ``EMERGENCY_JERK`` to ``EMERGENCY_DECEL``, held.
 
     Args:
-        xy: (S, T, 2) ego centres; yaw: (S, T) rad (ego frame); speed: (S, T) m/s.
+        speed: m/s (>= 0).   accel: current acceleration, m/s^2 (a positive one counts as 0
+            after the first cycle: the ramp starts from no braking).
     """
-    S, T = yaw.shape
-    d_tl = np.full((S, T), D_TL_NONE)
-    crosses = np.zeros(S, dtype=bool)
+    v, d = max(speed, 0.0), 0.0
+    a = min(accel, 0.0)
+    step = max(0.0, min(DT, v / -accel)) if accel < 0 else DT  # the latency cycle
+    d += v * step + 0.5 * accel * step**2
+    v = max(v + accel * step, 0.0)
+    if v <= 0.0:
+        return d
+    ramp = (EMERGENCY_DECEL + a) / EMERGENCY_JERK  # s from a to -EMERGENCY_DECEL
+    # during the ramp v(t) = v + a t - J t^2 / 2: does it stop before the ramp ends?
+    j = EMERGENCY_JERK
+    disc = a * a + 2 * j * v
+    t_stop = (a + np.sqrt(disc)) / j  # the positive root of v + a t - j t^2 / 2 = 0
+    if t_stop <= ramp:
+        return d + v * t_stop + 0.5 * a * t_stop**2 - j * t_stop**3 / 6
+    d += v * ramp + 0.5 * a * ramp**2 - j * ramp**3 / 6
+    v_r = v + a * ramp - 0.5 * j * ramp**2
+    return d + v_r**2 / (2 * EMERGENCY_DECEL)
+
+
+def _active_lines(
+    ctx: DrivingContext,
+) -> list[tuple[NDArrayF64, NDArrayF64, NDArrayF64, float, int, float]]:
+    """The red and yellow stop lines the ego approaches: (start point a (2,), unit direction u
+    (2,) along the line, its normal n (2,) pointing back at an ego approaching along +x,
+    length m, state code, side0: the distance of the ego's front at t = 0 before the line, m,
+    >= 0); lines behind the front, turned more than 60 degrees from facing it, or of zero
+    length are left out."""
+    out = []
     active = np.isin(ctx.light_states, (RED, YELLOW))
-    if not np.any(active):
-        return d_tl, crosses
-    half_len = float(ctx.ego_size[0]) / 2
-    front = xy + half_len * np.stack((np.cos(yaw), np.sin(yaw)), axis=-1)  # (S, T, 2)
-    front0 = np.array([half_len, 0.0])
-    v0 = ctx.ego_speed
+    front0 = np.array([float(ctx.ego_size[0]) / 2, 0.0])
     for a_pt, b_pt, state in zip(
         ctx.stop_lines[active, 0], ctx.stop_lines[active, 1], ctx.light_states[active], strict=True
     ):
@@ -226,26 +260,89 @@ def light_distance(
         side0 = float(nrm @ (front0 - a_pt))
         if side0 < 0:
             continue  # the ego's front is already past it: a line behind never binds
+        out.append((a_pt, u, nrm, length, int(state), side0))
+    return out
+
+
+def _binds(ctx: DrivingContext, state: int, side0: float, emergency: float) -> bool:
+    """Whether a red (``emergency``: :func:`emergency_stop_distance` of the ego now) or yellow
+    line ``side0`` m ahead of the front binds (module constants)."""
+    if state == RED:
+        return emergency <= side0
+    room0 = side0 - max(min(STOP_LINE_BUFFER_M, side0 - STOP_LINE_CREEP_M), 0.0)
+    return ctx.ego_speed**2 <= 2 * COMFORT_DECEL * max(room0, 0.0)
+
+
+def binding_stop_lines(ctx: DrivingContext) -> list[tuple[float, bool]]:
+    """(side0 m, binds) of every red or yellow stop line ahead of the ego's front
+    (:func:`light_distance`'s rule)."""
+    emergency = emergency_stop_distance(ctx.ego_speed, ctx.ego_accel)
+    return [
+        (side0, _binds(ctx, state, side0, emergency))
+        for _, _, _, _, state, side0 in _active_lines(ctx)
+    ]
+
+
+def light_distance(
+    ctx: DrivingContext, xy: NDArrayF64, yaw: NDArrayF64, speed: NDArrayF64
+) -> tuple[NDArrayF64, NDArrayBool]:
+    """d_tl (S, T) and crosses (S,): stop lines of red/yellow lights on each sample's way.
+
+    The line's positive side faces an ego approaching along its heading (+x); lines behind the
+    ego's front at t = 0, or turned more than 60 degrees from facing it, are ignored. A red line
+    binds (its crossing is a hard constraint) while the ego can still stop before it braking as
+    hard as it may (:func:`emergency_stop_distance`), a yellow one while it can stop at
+    ``COMFORT_DECEL``; a binding line's ``crosses`` is True for samples that cross it, bring the
+    front within ``STOP_LINE_BUFFER_M`` of it (an ego already that near: move the front on by
+    more than ``STOP_LINE_CREEP_M``), or at any step need a harder stop before that buffer than
+    the one possible now (``STOP_DECEL_SLACK`` times it, at least ``COMFORT_DECEL``): a stop
+    that has begun is never given up, and is never left to get harder. The buffer keeps a
+    stopped ego from creeping onto the line over many cycles (each replanned stop covers a
+    little ground) and absorbs centimetres of disagreement between the planner's box and the
+    vehicle's. Lines that do not bind are still measured (the risk channel's cost).
+
+    Args:
+        xy: (S, T, 2) ego centres; yaw: (S, T) rad (ego frame); speed: (S, T) m/s.
+    """
+    S, T = yaw.shape
+    d_tl = np.full((S, T), D_TL_NONE)
+    crosses = np.zeros(S, dtype=bool)
+    lines = _active_lines(ctx)
+    if not lines:
+        return d_tl, crosses
+    half_len = float(ctx.ego_size[0]) / 2
+    front = xy + half_len * np.stack((np.cos(yaw), np.sin(yaw)), axis=-1)  # (S, T, 2)
+    v0 = ctx.ego_speed
+    emergency = emergency_stop_distance(v0, ctx.ego_accel)
+    margin = max(STOP_LINE_MARGIN, float(ctx.ego_size[1]) / 2 - STOP_LINE_OVERLAP_M)
+    for a_pt, u, nrm, length, state, side0 in lines:
         rel = front - a_pt
         delta = rel @ nrm  # (S, T) signed distance to the line
         along = rel @ u
-        within = (along >= -STOP_LINE_MARGIN) & (along <= length + STOP_LINE_MARGIN)
+        within = (along >= -margin) & (along <= length + margin)
         # crossing between consecutive points (the first step crosses from the t = 0 front)
         prev = np.concatenate((np.full((S, 1), side0), delta[:, :-1]), axis=1)
         crossing = (prev >= 0) & (delta < 0) & within
         crossed = np.maximum.accumulate(crossing, axis=1)
         on_way = within & ((delta >= 0) | crossed)
         d_tl = np.where(on_way, np.minimum(d_tl, delta), d_tl)
-        decel = STOP_DECEL[int(state)]
-        if side0 > v0**2 / (2 * decel):  # the ego can still stop: the line binds
-            # crossing within the horizon, entering the buffer (or, inside it, creeping on),
-            # or ending too fast to stop before the buffer
-            floor = min(STOP_LINE_BUFFER_M, side0 - STOP_LINE_CREEP_M)
-            enters = np.any(on_way & (delta < floor), axis=1)
-            v_end = speed[:, -1]
-            room = delta[:, -1] - max(floor, 0.0)
-            too_fast = on_way[:, -1] & (delta[:, -1] >= 0) & (room < v_end**2 / (2 * decel))
-            crosses |= crossed[:, -1] | enters | too_fast
+        floor = min(STOP_LINE_BUFFER_M, side0 - STOP_LINE_CREEP_M)
+        room0 = side0 - max(floor, 0.0)
+        if not _binds(ctx, state, side0, emergency):
+            continue
+        # the deceleration a stop before the buffer needs now, and what the samples may leave
+        need0 = v0**2 / (2 * room0) if room0 > 0.0 else 0.0
+        allowed = max(COMFORT_DECEL, STOP_DECEL_SLACK * need0)
+        if state == YELLOW:
+            allowed = COMFORT_DECEL
+        # crossing within the horizon, entering the buffer (or, inside it, creeping on),
+        # or ending too fast to stop before the buffer within the allowed deceleration
+        enters = np.any(on_way & (delta < floor), axis=1)
+        room = delta - max(floor, 0.0)  # (S, T)
+        too_fast = np.any(on_way & (delta >= 0) & (speed**2 > 2 * allowed * room), axis=1)
+        crosses |= crossed[:, -1] | enters | too_fast
+        if v0 < STOP_HOLD_SPEED and room0 < STOP_HOLD_M:  # hold: no speeding up, end stopped
+            crosses |= np.any(speed > max(v0, 0.05) + 1e-3, axis=1) | (speed[:, -1] > 0.05)
     return d_tl, crosses
 
 
@@ -766,15 +863,19 @@ def following_violation(
     braking are also held to where they stop if they keep braking as observed
     (:func:`braking_extrapolation`): a prediction that lets a braking lead roll on must not
     lead the ego into it. A collision
-    that far ahead is beyond the horizon of P_col, but no later cycle can avoid it. Samples
-    ending slower than ``FOLLOW_MIN_SPEED`` are never flagged, nor are those in ``skip``.
+    that far ahead is beyond the horizon of P_col, but no later cycle can avoid it. The gap
+    needed is at least ``FOLLOW_STANDSTILL_GAP_M`` (a stop behind a standing car, or a crawl in
+    a queue, keeps that much room instead of creeping into contact). Samples that stand still
+    (their end within ``FOLLOW_STAND_M`` of the start) are never flagged, nor those in
+    ``skip``.
     """
     S = lat.count
     out = np.zeros(S, dtype=bool)
     N = pred.num_agents
     if N == 0 or pred.mu.shape[2] < 2:
         return out
-    rows = np.flatnonzero(lat.v[:, -1] >= FOLLOW_MIN_SPEED)
+    moved = np.hypot(*(lat.xy[:, -1] - lat.xy[:, 0]).T)
+    rows = np.flatnonzero(moved > FOLLOW_STAND_M)
     if skip is not None:
         rows = rows[~skip[rows]]
     n_i, m_i = np.nonzero(pred.probs >= FOLLOW_MODE_PROB)
@@ -813,10 +914,11 @@ def following_violation(
     ego_half_l, ego_half_w = float(ctx.ego_size[0]) / 2, float(ctx.ego_size[1]) / 2
     corridor = np.abs(across) < ego_half_w + half[None, :, 1] + FOLLOW_LATERAL_MARGIN_M
     gap = lon - ego_half_l - half[None, :, 0]
-    need = (
+    need = np.maximum(
         v[:, None] ** 2 / (2 * FOLLOW_EGO_DECEL)
         - np.maximum(v_lon, 0.0) ** 2 / (2 * FOLLOW_AGENT_DECEL)
-        + FOLLOW_MIN_GAP_M
+        + FOLLOW_MIN_GAP_M,
+        FOLLOW_STANDSTILL_GAP_M,
     )
     out[rows] = np.any((lon > 0.0) & corridor & along & (gap < need), axis=1)
     return out

@@ -26,6 +26,7 @@ from riskmap.lattice import (
     LatticeConfig,
     frenet_start,
     frenet_to_cartesian,
+    heading_offset,
     sample_lattice,
 )
 from riskmap.measurements import D_TL_NONE, CollisionSetup, Measurements, measure
@@ -141,27 +142,44 @@ def stopping_decel(ctx: DrivingContext, m: Measurements | None = None) -> float:
     return float(np.clip(need, FALLBACK_DECEL, EMERGENCY_DECEL))
 
 
+STOP_ALONG_LINE_RAD = 0.3  # the fallback stop follows the first line only when this aligned
+
+
 def stopping_trajectory(ctx: DrivingContext, decel: float = FALLBACK_DECEL) -> NDArrayF64:
-    """A stop along the current lane: (30, 6) [t, x, y, yaw, v, a], ego frame.
+    """A stop: (30, 6) [t, x, y, yaw, v, a], ego frame.
 
     Decelerates at ``decel`` m/s^2 (``FALLBACK_DECEL``, comfortable, unless the planner needs
-    more: :func:`stopping_decel`) until standstill, holding its current lateral offset from the
-    first route line.
+    more: :func:`stopping_decel`) until standstill: along the first route line holding the
+    current lateral offset when the ego is within ``STOP_ALONG_LINE_RAD`` of the line's heading,
+    otherwise along its own heading on an arc of its current curvature (a car standing or
+    turning across its line stops where it points: it cannot snap to the line's heading).
     """
     ref = ctx.routes[0]
-    s0, sd0, _, d0, _, _ = frenet_start(ref, ctx.ego_speed, 0.0, 0.0)
     t = T_GRID
-    sd0 = max(sd0, 0.0)  # facing against the line: stop where it stands
+    v0 = max(ctx.ego_speed, 0.0)
+    if heading_offset(ref) <= STOP_ALONG_LINE_RAD:
+        s0, sd0, _, d0, _, _ = frenet_start(ref, v0, 0.0, 0.0)
+        sd0 = max(sd0, 0.0)  # facing against the line: stop where it stands
+    else:
+        s0, sd0, d0 = 0.0, v0, 0.0
     t_stop = sd0 / decel
     tc = np.minimum(t, t_stop)
     s = s0 + sd0 * tc - 0.5 * decel * tc**2
     s_d = np.maximum(sd0 - decel * t, 0.0)
     s_dd = np.where(t < t_stop, -decel, 0.0)
-    z = np.zeros_like(t)
-    xy, yaw, v, a, _ = frenet_to_cartesian(
-        ref, s[None], s_d[None], s_dd[None], (z + d0)[None], z[None], z[None]
-    )
-    return np.column_stack((t[1:], xy[0, 1:], yaw[0, 1:], v[0, 1:], a[0, 1:]))
+    if heading_offset(ref) <= STOP_ALONG_LINE_RAD:
+        z = np.zeros_like(t)
+        xy, yaw, v, a, _ = frenet_to_cartesian(
+            ref, s[None], s_d[None], s_dd[None], (z + d0)[None], z[None], z[None]
+        )
+        return np.column_stack((t[1:], xy[0, 1:], yaw[0, 1:], v[0, 1:], a[0, 1:]))
+    k = float(np.clip(ctx.ego_yaw_rate / max(v0, 1.0), -0.25, 0.25))
+    yaw = k * s
+    if abs(k) > 1e-9:
+        x, y = np.sin(k * s) / k, (1.0 - np.cos(k * s)) / k
+    else:
+        x, y = s, np.zeros_like(s)
+    return np.column_stack((t[1:], x[1:], y[1:], yaw[1:], s_d[1:], s_dd[1:]))
 
 
 def plan(

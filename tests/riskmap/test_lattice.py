@@ -107,9 +107,15 @@ def test_current_offset_is_always_sampled() -> None:
     lat = sample_lattice(ctx, 400)
     keep = np.isclose(lat.d_end, 0.37)
     assert keep.any()
-    # standing still and keeping the offset is feasible (a stopped car cannot slide sideways)
+    # standing still and keeping the offset is feasible
     assert np.any(lat.feasible & keep & (lat.v_end == 0.0))
-    assert not np.any(lat.feasible & ~keep & np.isnan(lat.stop_time) & (lat.v_end == 0.0))
+    # a stopped car cannot slide sideways: every feasible sample moves along its heading
+    step = np.diff(lat.xy, axis=1)  # (S, 30, 2)
+    dist = np.linalg.norm(step, axis=-1)
+    mid = 0.5 * (lat.yaw[:, 1:] + lat.yaw[:, :-1])
+    across = -step[..., 0] * np.sin(mid) + step[..., 1] * np.cos(mid)
+    ok = lat.feasible
+    assert np.all(np.abs(across[ok]) <= 0.05 * dist[ok] + 1e-6)
 
 
 def test_curved_reference_line_cartesian_state() -> None:

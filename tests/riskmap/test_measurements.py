@@ -13,6 +13,7 @@ from riskmap.lattice import Lattice, sample_lattice
 from riskmap.measurements import (
     D_SDF_MAX,
     D_TL_NONE,
+    STOP_LINE_OVERLAP_M,
     WEDGE_H_MAX,
     WEDGE_NH,
     WEDGE_NW,
@@ -21,6 +22,7 @@ from riskmap.measurements import (
     collision_probability,
     ctx_agent_yaw,
     gaussian_mass_in_polygons,
+    light_distance,
     measure,
     wedge_table,
 )
@@ -40,6 +42,7 @@ def test_sample_through_an_obstacle_gets_negative_sdf() -> None:
         straight_road(lanes=1, ego_speed=10.0, obstacles=[(25.0, 0.0, 4.5, 2.0)])
     )
     through = (np.abs(lat.d_end) < 0.3) & (lat.v_end > 9.0) & np.isnan(lat.stop_time)
+    through &= lat.feasible  # infeasible samples are not measured (they read D_SDF_MAX)
     assert through.any()
     assert np.all(m.d_sdf[through].min(axis=1) < 0.0)
     # samples that stop well before the car stay clear of it
@@ -70,11 +73,29 @@ def test_crossing_a_red_or_yellow_stop_line_is_flagged(state: str) -> None:
     # before the line d_tl is the remaining distance of the front (feasible samples: the
     # infeasible ones include cars that turn across the lane while stopping)
     front_y = lat.xy[:, -1, 1] + 2.4 * np.sin(lat.yaw[:, -1])
-    beside = np.abs(front_y) <= 1.75 + 0.5  # the stop line spans the lane, +-0.5 m margin
+    # the stop line spans the lane, extended by the ego's half width less the overlap
+    beside = np.abs(front_y) <= 1.75 + (1.0 - STOP_LINE_OVERLAP_M)
     ahead = ~crossing & lat.feasible & beside
     assert ahead.sum() > 20
     assert np.all(m.d_tl[~crossing & ~beside, -1] == D_TL_NONE)
     np.testing.assert_allclose(m.d_tl[ahead, -1], 30.0 - front_end[ahead], atol=1e-6)
+
+
+def test_a_plan_cannot_slip_past_the_end_of_a_red_line() -> None:
+    """A one-lane red line 20 m ahead: a sample drifting to the lane edge crosses it with its
+    front's centre 0.65 m beyond the line's end (the edge of the front still over the line)
+    and is flagged like the one straight through; one in the next lane's centre is not."""
+    ctx = DrivingContext.from_request(
+        straight_road(lanes=1, ego_speed=8.0, lights=[(2.4 + 20.0, "red")])
+    )
+    t = np.arange(1, 31) * 0.1
+    x = 8.0 * t  # 24 m in 3 s: the front crosses the line
+    lateral = np.stack((np.zeros(30), -2.57 * t / 3.0, np.full(30, -3.5)))  # (3, 30)
+    xy = np.stack((np.broadcast_to(x, (3, 30)), lateral), axis=-1)
+    yaw = np.zeros((3, 30))
+    yaw[1] = np.arctan2(-2.57 / 3.0, 8.0)
+    _, crosses = light_distance(ctx, xy, yaw, np.full((3, 30), 8.0))
+    assert crosses.tolist() == [True, True, False]
 
 
 def test_green_and_unknown_lights_are_not_constraints() -> None:

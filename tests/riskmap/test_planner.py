@@ -207,7 +207,16 @@ def test_fallback_facing_against_the_route_stops_in_place() -> None:
     from riskmap.planner import stopping_trajectory
 
     traj = stopping_trajectory(ctx)
-    assert np.all(np.hypot(traj[:, 1], traj[:, 2]) < 0.5)  # no jump
+    # no jump onto the (reversed) line: the stop starts at the ego and runs along its heading
+    assert np.hypot(traj[0, 1], traj[0, 2]) < 8.0 * 0.1 + 1e-6
+    assert np.all(np.abs(traj[:, 2]) < 1e-9) and np.all(np.abs(traj[:, 3]) < 1e-9)
+    assert np.all(np.diff(traj[:, 1]) >= 0.0) and traj[-1, 4] == 0.0
+    # in the plan (no sample can turn back onto the line) the fallback brakes hard enough to
+    # stop short of the wall 7 m ahead, along the ego's heading
+    result = plan(ctx)
+    assert result.status == "fallback"
+    assert result.trajectory[:, 1].max() + 2.4 < 7.0 - 0.5
+    assert np.all(np.abs(result.trajectory[:, 3]) < 1e-9)
 
 
 def test_broken_predictions_fail_loudly() -> None:
