@@ -1,13 +1,15 @@
 """Stage 2 (paper III-D to III-F): risk-parameter heads, the cost in torch, the imitation losses.
 
-:class:`RiskHeads` maps the stage-1 context feature (B, D) and the ego state [speed, route
-speed limit] (B, 2) to the cost parameters of :class:`riskmap.cost.CostParams`: ``beta`` and
-``lam`` (B, 3, 30) per distance channel (reference lane, static obstacle, traffic light),
-``w_col`` (B, 30), ``w_smooth`` (B, 2), ``w_d`` (B,) and the target speed ``v_bar`` (B, 30) from a
-shallow decoder. ``time_varying=False`` gives one value per channel broadcast over the 30 steps
-(the paper's "constant" rows); ``form="linear"`` is the LN ablation (``beta * d + lam``). At
-initialisation every head outputs the hand-set parameters (``riskmap.cost.default_params``) and
-``v_bar`` = the current speed, so training starts from the hand-set planner.
+:class:`RiskHeads` maps the stage-1 context feature (B, D) and the ego's situation (B, F) (the
+features of :mod:`riskmap.situation`: speed, speed limit, acceleration, the gap to a lead and its
+speed, the gap to a binding stop line, the speed the curve ahead allows) to the cost parameters of
+:class:`riskmap.cost.CostParams`: ``beta`` and ``lam`` (B, 3, 30) per distance channel (reference
+lane, static obstacle, traffic light), ``w_col`` (B, 30), ``w_smooth`` (B, 2), ``w_d`` (B,) and the
+target speed ``v_bar`` (B, 30) from a shallow decoder. ``time_varying=False`` gives one value per
+channel broadcast over the 30 steps (the paper's "constant" rows); ``form="linear"`` is the LN
+ablation (``beta * d + lam``). At initialisation every head outputs the hand-set parameters
+(``riskmap.cost.default_params``) and ``v_bar`` = the current speed, so training starts from the
+hand-set planner.
 
 :func:`torch_cost` is :func:`riskmap.cost.evaluate_cost` in torch, term for term (a parity test
 holds them within 1e-5 relative). :func:`imitation_losses` are the paper's terms: the demo's cost,
@@ -28,6 +30,7 @@ from torch import Tensor, nn
 from torch.nn import functional
 
 from riskmap.cost import EXP_CLAMP, default_params
+from riskmap.situation import HEAD_STATE_FEATURES, HEAD_STATE_SCALE, check_state_features
 
 STEPS = 30
 LOSS_TERMS = ("demo", "sel", "l2", "con", "v")
@@ -56,10 +59,13 @@ class HeadConfig:
     hidden: int = 128
     time_varying: bool = True
     form: str = "risk"  # "risk" (beta * exp(lambda * d)) or "linear" (beta * d + lambda)
+    # the ``state`` input: names of riskmap.situation.HEAD_STATE_FEATURES, "speed" first
+    state_features: tuple[str, ...] = HEAD_STATE_FEATURES
 
     def __post_init__(self) -> None:
         if self.form not in ("risk", "linear"):
             raise ValueError(f"form must be 'risk' or 'linear', not {self.form!r}")
+        object.__setattr__(self, "state_features", check_state_features(self.state_features))
 
 
 class RiskHeads(nn.Module):
@@ -71,7 +77,7 @@ class RiskHeads(nn.Module):
         n = STEPS if cfg.time_varying else 1
         self.n = n
         self.trunk = nn.Sequential(
-            nn.Linear(cfg.context_dim + 2, cfg.hidden), nn.ReLU(),
+            nn.Linear(cfg.context_dim + len(cfg.state_features), cfg.hidden), nn.ReLU(),
             nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(),
         )  # fmt: skip
         # one linear layer per group; zero weights + bias = the hand-set values at init
@@ -81,6 +87,8 @@ class RiskHeads(nn.Module):
         self.w_smooth = nn.Linear(cfg.hidden, 2)
         self.w_d = nn.Linear(cfg.hidden, 1)
         self.v_bar = nn.Sequential(nn.Linear(cfg.hidden, 64), nn.ReLU(), nn.Linear(64, STEPS))
+        scales = [HEAD_STATE_SCALE[f] for f in cfg.state_features]
+        self.register_buffer("state_scale", torch.tensor(scales, dtype=torch.float32), False)
         d = default_params()
         if cfg.form == "linear":  # start flat: risk = 0 * d + 0 (the data decides)
             beta0, lam0 = [0.1, -0.1, -0.1], [0.0, 0.0, 0.0]
@@ -106,13 +114,14 @@ class RiskHeads(nn.Module):
         nn.init.zeros_(self.v_bar[-1].bias)
 
     def forward(self, context: Tensor, state: Tensor) -> dict[str, Tensor]:
-        """``context`` (B, D), ``state`` (B, 2) [speed, speed limit] m/s -> parameters.
+        """``context`` (B, D), ``state`` (B, F) (``cfg.state_features``, unscaled; speed
+        first, m/s) -> parameters.
 
         Returns ``beta`` / ``lam`` (B, 3, 30), ``w_col`` (B, 30), ``w_smooth`` (B, 2),
         ``w_d`` (B,), ``v_bar`` (B, 30) m/s.
         """
         B = context.shape[0]
-        x = torch.cat((context, state / torch.tensor([15.0, 20.0])), dim=-1)
+        x = torch.cat((context, state / self.state_scale), dim=-1)
         h = self.trunk(x)
         beta = self.beta(h).reshape(B, 3, self.n)
         if self.cfg.form == "risk":

@@ -44,6 +44,7 @@ from riskmap.model_io import (
     RISK_HEADS_OUTPUT_SPEC,
     cost_params_from_outputs,
 )
+from riskmap.situation import HEAD_STATE_SCALE
 
 HEADS_NAME = "risk_heads.onnx"
 HEADS_WEIGHTS = "risk_heads.pt"
@@ -81,7 +82,11 @@ def export_heads_onnx(heads: RiskHeads, path: Path) -> None:
     import onnx
 
     d = heads.cfg.context_dim
-    ex = (torch.randn(3, d), torch.tensor([[5.0, 13.9], [0.0, 8.3], [12.0, 20.0]]))
+    scales = torch.tensor([HEAD_STATE_SCALE[f] for f in heads.cfg.state_features])
+    ex = (
+        torch.randn(3, d),
+        torch.rand(3, len(scales), generator=torch.Generator().manual_seed(0)) * scales,
+    )
     batch = torch.export.Dim("B")
     dynamo_export(
         OnnxRiskHeads(heads).eval(), ex, path, {"context": {0: batch}, "state": {0: batch}},
@@ -123,17 +128,18 @@ def heads_parity(
     """Parity of the exported heads (module docstring, step 3).
 
     Args:
-        real: stage-2 arrays of real windows: ``context`` (W, D), ``state`` (W, 2) and, for the
+        real: stage-2 arrays of real windows: ``context`` (W, D), ``state`` (W, F) and, for the
             end-to-end check, ``meas`` (W, S, 30, 7) and ``valid`` (W, S) (the hard constraints).
     """
     rng = np.random.default_rng(0)
     d = heads.cfg.context_dim
     scale = float(np.std(real["context"])) if real is not None and len(real["context"]) else 1.0
     worst_abs, worst_rel = 0.0, 0.0
+    scales = np.array([HEAD_STATE_SCALE[f] for f in heads.cfg.state_features])
     for i in range(contexts):
         b = 1 + i % 7
         ctx = (rng.standard_normal((b, d)) * scale).astype(np.float32)
-        st = np.stack([rng.uniform(0, 20, b), rng.uniform(5, 25, b)], axis=1).astype(np.float32)
+        st = (rng.uniform(0.0, 1.0, (b, len(scales))) * scales).astype(np.float32)
         a, r = _diff(torch_head_outputs(heads, ctx, st), onnx_head_outputs(session, ctx, st))
         worst_abs, worst_rel = max(worst_abs, a), max(worst_rel, r)
     report: dict[str, Any] = {
@@ -231,7 +237,8 @@ def export_heads(
         "head_config": dataclasses.asdict(heads.cfg),
         "inputs": _spec(RISK_HEADS_INPUT_SPEC),
         "outputs": _spec(RISK_HEADS_OUTPUT_SPEC),
-        "state": "[ego speed, first route's speed limit] m/s (riskmap.model_io.risk_head_state)",
+        "state": "riskmap.model_io.risk_head_state: the state_features, unscaled (m/s, m/s^2, m)",
+        "state_features": list(heads.cfg.state_features),
         "parity": parity,
         "training": {
             "checkpoint": str(heads_checkpoint),

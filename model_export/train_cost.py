@@ -36,6 +36,7 @@ from model_export.cost_model import (
     sample_distance,
     torch_cost,
 )
+from riskmap.situation import LEGACY_HEAD_STATE
 
 TRAIN_KEYS = ("meas", "valid", "xy", "demo_meas", "demo_xy", "demo_speed", "context", "state")
 
@@ -204,7 +205,9 @@ def load_heads_checkpoint(path: Path | str) -> tuple[RiskHeads, dict[str, Any]]:
     """The eval-mode :class:`RiskHeads` of a ``best.pt`` (or an exported ``risk_heads.pt``) and
     the checkpoint dict."""
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
-    heads = RiskHeads(HeadConfig(**ckpt["head_config"]))
+    cfg = dict(ckpt["head_config"])
+    cfg.setdefault("state_features", LEGACY_HEAD_STATE)  # trained before the features
+    heads = RiskHeads(HeadConfig(**cfg))
     heads.load_state_dict(ckpt["heads"])
     return heads.eval(), ckpt
 
@@ -229,8 +232,9 @@ class BCPlanner(nn.Module):
         )  # fmt: skip
 
     def forward(self, context: Tensor, state: Tensor) -> Tensor:
-        """(B, D), (B, 2) -> (B, 30, 2) positions, m, ego frame."""
-        x = torch.cat((context, state / torch.tensor([15.0, 20.0])), dim=-1)
+        """(B, D), (B, F) (speed and speed limit first, m/s; only those two are read) ->
+        (B, 30, 2) positions, m, ego frame."""
+        x = torch.cat((context, state[:, :2] / torch.tensor([15.0, 20.0])), dim=-1)
         return self.net(x).reshape(-1, 30, 2) * 10.0
 
 

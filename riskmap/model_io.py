@@ -22,6 +22,7 @@ from riskmap.context import DrivingContext
 from riskmap.cost import CostParams
 from riskmap.features import FeatureSpec, featurize
 from riskmap.prediction import Prediction, constant_velocity
+from riskmap.situation import HEAD_STATE_FEATURES, head_state
 
 PREDICTOR_FORMAT = "riskmap-predictor-v1"
 
@@ -50,7 +51,7 @@ OUTPUT_SPEC: dict[str, tuple[str, tuple[str | int, ...]]] = {
 # the risk heads (stage 2, an optional second graph of the same model folder); D context width
 RISK_HEADS_INPUT_SPEC: dict[str, tuple[str, tuple[str | int, ...]]] = {
     "context": ("float32", ("B", "D")),
-    "state": ("float32", ("B", 2)),
+    "state": ("float32", ("B", "F")),
 }
 RISK_HEADS_OUTPUT_SPEC: dict[str, tuple[str, tuple[str | int, ...]]] = {
     "beta": ("float32", ("B", 3, 30)),
@@ -62,11 +63,14 @@ RISK_HEADS_OUTPUT_SPEC: dict[str, tuple[str, tuple[str | int, ...]]] = {
 }
 
 
-def risk_head_state(ctx: DrivingContext) -> np.ndarray:
-    """The risk heads' ``state`` input of one context: (1, 2) float32 [ego speed, speed limit
-    of the first route] in m/s, exactly what stage-2 training stored per window."""
-    limit = float(ctx.route_speed_limits[0]) if len(ctx.route_speed_limits) else 0.0
-    return np.array([[ctx.ego_speed, limit]], dtype=np.float32)
+def risk_head_state(
+    ctx: DrivingContext, features: tuple[str, ...] = HEAD_STATE_FEATURES
+) -> np.ndarray:
+    """The risk heads' ``state`` input of one context: (1, F) float32, the named features of
+    :mod:`riskmap.situation` in order, unscaled (m/s, m/s^2, m), exactly what stage-2 training
+    stored per window. Heads exported before these features take
+    :data:`~riskmap.situation.LEGACY_HEAD_STATE` ([ego speed, first route's speed limit])."""
+    return head_state(ctx, features)
 
 
 def predictor_feeds(

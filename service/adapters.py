@@ -27,6 +27,7 @@ from riskmap.model_io import (
     predictor_feeds,
     risk_head_state,
 )
+from riskmap.situation import LEGACY_HEAD_STATE, check_state_features
 from service.runtime import Inference, InferFn, Manifest, ModelLoadError, register_adapter
 
 OUTPUT_NAMES = ("mu", "sigma", "rho", "probs")
@@ -50,7 +51,7 @@ def predictor_adapter(sessions: dict[str, Any], manifest: Manifest) -> InferFn:
     except TypeError as exc:
         raise ModelLoadError(f"{manifest.name}: bad feature_spec in the manifest: {exc}") from None
 
-    heads, form = _risk_heads(sessions, manifest)
+    heads, form, state_features = _risk_heads(sessions, manifest)
     names = list(OUTPUT_NAMES) + (["context"] if heads is not None else [])
     head_names = list(RISK_HEADS_OUTPUT_SPEC)
 
@@ -61,7 +62,7 @@ def predictor_adapter(sessions: dict[str, Any], manifest: Manifest) -> InferFn:
         prediction = prediction_from_outputs(outputs, index, ctx)
         if heads is None:
             return Inference(prediction, None)
-        state = risk_head_state(ctx)
+        state = risk_head_state(ctx, state_features)
         hv = heads.run(head_names, {"context": outputs["context"], "state": state})
         params = cost_params_from_outputs(dict(zip(head_names, hv, strict=True)), form)
         return Inference(prediction, params)
@@ -69,11 +70,13 @@ def predictor_adapter(sessions: dict[str, Any], manifest: Manifest) -> InferFn:
     return infer
 
 
-def _risk_heads(sessions: dict[str, Any], manifest: Manifest) -> tuple[Any, str]:
-    """The risk-head session and cost form of a manifest's ``risk_heads`` section (or None)."""
+def _risk_heads(sessions: dict[str, Any], manifest: Manifest) -> tuple[Any, str, tuple[str, ...]]:
+    """The risk-head session (or None), cost form and state features of a manifest's
+    ``risk_heads`` section (``state_features`` absent: the heads of before them,
+    :data:`riskmap.situation.LEGACY_HEAD_STATE`)."""
     section = manifest.raw.get("risk_heads")
     if not section:
-        return None, "risk"
+        return None, "risk", LEGACY_HEAD_STATE
     entry = section.get("entry")
     session = sessions.get(entry)
     form = section.get("form", "risk")
@@ -89,7 +92,18 @@ def _risk_heads(sessions: dict[str, Any], manifest: Manifest) -> tuple[Any, str]
             f"{manifest.name}: the risk heads' inputs {sorted(ins)} / outputs {sorted(outs)} do "
             f"not match {list(RISK_HEADS_INPUT_SPEC)} / {list(RISK_HEADS_OUTPUT_SPEC)}"
         )
-    return session, form
+    try:
+        features = check_state_features(section.get("state_features", LEGACY_HEAD_STATE))
+    except (TypeError, ValueError) as exc:
+        raise ModelLoadError(f"{manifest.name}: risk_heads.state_features: {exc}") from None
+    dims = session.get_inputs()
+    width = next((i.shape[-1] for i in dims if i.name == "state"), None)
+    if isinstance(width, int) and width != len(features):
+        raise ModelLoadError(
+            f"{manifest.name}: the risk heads take a state of {width}, the manifest names "
+            f"{len(features)} state_features {list(features)}"
+        )
+    return session, form, features
 
 
 register_adapter(PREDICTOR_FORMAT, predictor_adapter)

@@ -47,7 +47,15 @@ def test_torch_cost_equals_the_numpy_cost(form: str, time_varying: bool) -> None
     heads = RiskHeads(HeadConfig(context_dim=8, hidden=16, time_varying=time_varying, form=form))
     for p in heads.parameters():  # move away from the hand-set init
         p.data += 0.3 * torch.randn_like(p)
-    ctx, state = torch.randn(3, 8), torch.tensor([[8.0, 13.9], [0.0, 8.3], [14.0, 13.9]])
+    ctx = torch.randn(3, 8)
+    # [speed, limit, accel, lead gap, lead speed, stop gap, curve speed] (riskmap.situation)
+    state = torch.tensor(
+        [
+            [8.0, 13.9, 0.5, 60.0, 0.0, 60.0, 13.9],
+            [0.0, 8.3, 0.0, 7.0, 0.0, 60.0, 8.3],
+            [14.0, 13.9, -1.0, 25.0, 12.0, 30.0, 9.0],
+        ]
+    )
     meas = _meas(rng, 3, 11)
     with torch.no_grad():
         params = heads(ctx, state)
@@ -62,7 +70,10 @@ def test_torch_cost_equals_the_numpy_cost(form: str, time_varying: bool) -> None
 def test_heads_start_at_the_handset_cost() -> None:
     heads = RiskHeads(HeadConfig(context_dim=8, hidden=16))
     with torch.no_grad():
-        p = heads(torch.randn(2, 8), torch.tensor([[7.0, 13.9], [3.0, 8.3]]))
+        state = torch.tensor(
+            [[7.0, 13.9, 0.0, 60.0, 0.0, 60.0, 13.9], [3.0, 8.3, 1.0, 9.0, 2.0, 60.0, 8.3]]
+        )
+        p = heads(torch.randn(2, 8), state)
     d = default_params()
     np.testing.assert_allclose(p["beta"][0, :, 0].numpy(), d.beta, rtol=1e-5)
     np.testing.assert_allclose(p["lam"][1, :, 7].numpy(), d.lam, rtol=1e-5)
@@ -92,7 +103,7 @@ def _batch(seed: int = 0) -> dict[str, torch.Tensor]:
         "demo_xy": torch.from_numpy(xy[:, 3] + rng.normal(0, 0.2, (B, 30, 2))).float(),
         "valid": torch.from_numpy(rng.random((B, S)) > 0.3) | (torch.arange(S) == 3),
         "context": torch.randn(B, 8),
-        "state": torch.tensor([[8.0, 13.9]] * B),
+        "state": torch.tensor([[8.0, 13.9, 0.0, 60.0, 0.0, 60.0, 13.9]] * B),
         "demo_speed": torch.full((B, 30), 9.0),
     }
 
@@ -137,7 +148,9 @@ def test_a_sample_measured_as_a_demonstration_matches_its_lattice_measurements()
     lat = sample_lattice(ctx, 100)
     pred = constant_velocity(ctx)
     m = measure(ctx, lat, pred)
-    i = int(np.flatnonzero(lat.feasible)[len(np.flatnonzero(lat.feasible)) // 2])
+    # a speed profile (a stop's speed has a kink where it halts, which finite differences smear)
+    pick = np.flatnonzero(lat.feasible & np.isnan(lat.stop_time) & (lat.v_end > 0.0))
+    i = int(pick[len(pick) // 2])
     v = lat.v[i, 1:]
     fut = np.column_stack(
         (lat.xy[i, 1:], lat.yaw[i, 1:], v * np.cos(lat.yaw[i, 1:]), v * np.sin(lat.yaw[i, 1:]))
@@ -183,3 +196,37 @@ def test_cost_data_training_and_evaluation_end_to_end(root: Path, tmp_path: Path
     for name, m in res.items():
         assert m["windows"] == 6 and np.isfinite(m["ade"]), name
     assert res["constant_velocity"]["ade"] < 0.5
+
+
+def test_heads_read_every_state_feature_and_old_checkpoints_keep_two() -> None:
+    """The situation features reach the heads (a free road and a red line 8 m ahead give other
+    target speeds), and a checkpoint saved before them loads as [speed, speed limit]."""
+    import dataclasses
+
+    from model_export.train_cost import load_heads_checkpoint
+    from riskmap.situation import LEGACY_HEAD_STATE
+
+    torch.manual_seed(0)
+    heads = RiskHeads(HeadConfig(context_dim=8, hidden=16))
+    for p in heads.parameters():
+        p.data += 0.3 * torch.randn_like(p)
+    ctx = torch.randn(1, 8).repeat(2, 1)
+    free = [3.0, 13.9, 0.0, 60.0, 0.0, 60.0, 13.9]
+    red = [3.0, 13.9, 0.0, 60.0, 0.0, 8.0, 13.9]
+    with torch.no_grad():
+        v = heads(ctx, torch.tensor([free, red]))["v_bar"]
+    assert not torch.allclose(v[0], v[1])
+    with pytest.raises(ValueError, match="speed"):
+        HeadConfig(state_features=("speed_limit", "speed"))
+    old = RiskHeads(HeadConfig(context_dim=8, hidden=16, state_features=LEGACY_HEAD_STATE))
+    cfg = dataclasses.asdict(old.cfg)
+    del cfg["state_features"]  # what a checkpoint of before the features holds
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "old.pt"
+        torch.save({"heads": old.state_dict(), "head_config": cfg}, path)
+        loaded, _ = load_heads_checkpoint(path)
+    assert loaded.cfg.state_features == LEGACY_HEAD_STATE
+    assert loaded(torch.randn(2, 8), torch.tensor([[5.0, 13.9]] * 2))["v_bar"].shape == (2, 30)

@@ -26,6 +26,7 @@ from riskmap.context import DrivingContext
 from riskmap.contract import parse_request
 from riskmap.cost import default_params
 from riskmap.model_io import cost_params_from_outputs, predictor_feeds, risk_head_state
+from riskmap.situation import HEAD_STATE_FEATURES
 from riskmap.synthetic import straight_road
 
 TINY = EncoderConfig(d_model=32, rnn_dim=16, point_dim=16, heads=2, layers=1, ffn_dim=32)
@@ -77,12 +78,13 @@ def test_heads_graph_has_a_named_batch_axis_and_the_manifest_lists_it(folder: tu
         v.name: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]
         for v in (*proto.graph.input, *proto.graph.output)
     }
-    assert dims["context"] == ["B", 32] and dims["state"] == ["B", 2]
+    assert dims["context"] == ["B", 32] and dims["state"] == ["B", len(HEAD_STATE_FEATURES)]
     assert dims["beta"] == ["B", 3, 30] and dims["w_d"] == ["B"]
     manifest = json.loads((path / "manifest.json").read_text())
     listed = {f["path"] for f in manifest["files"]}
     assert {HEADS_NAME, HEADS_WEIGHTS, "predictor.onnx"} <= listed
     assert manifest["risk_heads"]["entry"] == HEADS_NAME
+    assert manifest["risk_heads"]["state_features"] == list(HEAD_STATE_FEATURES)
     assert manifest["risk_heads"]["parity"]["random"]["max_abs"] <= 1e-4
 
 
@@ -140,4 +142,22 @@ def test_a_tampered_heads_file_stops_the_service(folder: tuple, tmp_path: Path) 
     data[len(data) // 2] ^= 0x01
     (bad / HEADS_NAME).write_bytes(bytes(data))
     with pytest.raises(ModelLoadError, match="sha256 mismatch"):
+        load_model(Settings(model_dir=bad))
+
+
+def test_state_features_that_disagree_with_the_graph_stop_the_service(
+    folder: tuple, tmp_path: Path
+) -> None:
+    """A manifest naming two state features for heads that take seven (a hand-edited or
+    mixed-up folder) is refused at load, not served with a wrong state."""
+    from service.runtime import ModelLoadError, load_model
+    from service.settings import Settings
+
+    path, _, _ = folder
+    bad = tmp_path / "mixed"
+    shutil.copytree(path, bad)
+    manifest = json.loads((bad / "manifest.json").read_text())
+    del manifest["risk_heads"]["state_features"]  # reads as the old [speed, speed limit]
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelLoadError, match="state of 7"):
         load_model(Settings(model_dir=bad))
