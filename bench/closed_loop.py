@@ -6,7 +6,7 @@
 On the same episodes (network seeds of the test split, ``s % 10 == 9``, never trained on):
 
 (a) ``learned``: a service with the learned default model (``models/default``);
-(b) ``hand-set``: a second service with ``RISKMAP_MODEL_DIR`` pointing at an empty folder (the
+(b) ``hand-set``: a second service with ``RISKMAP_MODEL=handset`` (the
     hand-set cost with the constant-velocity predictor);
 (c) ``sumo``: SUMO's own driver on the same ego (the reference for progress).
 
@@ -188,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
             # python -m service on free loopback ports, default settings otherwise
             services["learned"] = LocalService.start(learned_env, log=Path(tmp) / "learned.log")
             services["hand-set"] = LocalService.start(
-                {"RISKMAP_MODEL_DIR": str(empty)}, log=Path(tmp) / "hand.log"
+                {"RISKMAP_MODEL": "handset", "RISKMAP_MODEL_DIR": str(empty)},
+                log=Path(tmp) / "hand.log",
             )
             for svc in services.values():
                 svc.wait_ready(READY_TIMEOUT_S, interval=0.3, request_timeout=2.0)

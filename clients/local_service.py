@@ -12,7 +12,7 @@ Example::
 
     from clients.local_service import LocalService
 
-    with LocalService.start({"RISKMAP_MODEL_DIR": ""}, log=Path("service.log")) as svc:
+    with LocalService.start({"RISKMAP_MODEL": "handset"}, log=Path("service.log")) as svc:
         svc.wait_ready(timeout=60.0)
         ...  # PlanClient(svc.url)
     # stopped here (terminate, then kill after the timeout)

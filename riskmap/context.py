@@ -39,6 +39,13 @@ HISTORY_T: NDArrayF64 = np.round(np.arange(-(HISTORY_STEPS - 1), 1) * DT, 10)  #
 MAX_GAP_S = 0.15
 SNAP_S = 0.05
 DEFAULT_SPEED_LIMIT = 13.9  # m/s (50 km/h) where a route line has none
+DEGENERATE_OBSTACLE_M = 0.1  # a static obstacle of < 3 distinct points: this far around them
+
+
+def _inflate(points: NDArrayF64, r: float) -> NDArrayF64:
+    """(P, 2) points -> (4P, 2): each moved by ``r`` along +x, -x, +y, -y (same frame, m)."""
+    offsets = np.array([[r, 0.0], [-r, 0.0], [0.0, r], [0.0, -r]])
+    return (points[:, None, :] + offsets[None]).reshape(-1, 2)
 
 
 @dataclass(frozen=True)
@@ -49,7 +56,6 @@ class ContextLimits:
     max_agents: int = 128
     max_polylines: int = 256
     max_points: int = 2000
-    max_routes: int = 8  # reference lines: more is rejected (each gets its own lattice)
     # static obstacle outlines with more vertices are replaced by the 32-gon of supporting lines
     # around them (d_sdf costs O(vertices) per sample point): conservative, within 0.5 %
     max_obstacle_vertices: int = 32
@@ -139,10 +145,12 @@ class DrivingContext:
             of ``AGENT_TYPES``; agent_sizes (N, 2) [length, width].
         routes: R reference lines (current lane first), route_ids, route_speed_limits (R,) m/s
             (``DEFAULT_SPEED_LIMIT`` where the request gave none), route_points: the raw
-            centrelines (P_r, 2).
+            centrelines (P_r, 2); route_source (R,): each one's index in the request's
+            ``map.route`` (a degenerate line is dropped while a usable one remains).
         lanes, crosswalks, obstacles: lists of (P, 2) polylines / polygons with their ids.
         stop_lines (K, 2, 2) and light_states (K,) int codes of ``LIGHT_STATES``.
-        warnings: what was clipped.
+        warnings: what was clipped, and the degenerate map elements dropped (or, for static
+            obstacles, replaced by the small polygon around their points).
     """
 
     pose: SE2
@@ -171,6 +179,8 @@ class DrivingContext:
     obstacle_ids: list[str] = field(default_factory=list)
     obstacles: list[NDArrayF64] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    # index into the request's map.route of each of ``routes`` (a degenerate line is dropped)
+    route_source: NDArrayInt = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
     @property
     def num_agents(self) -> int:
@@ -251,12 +261,18 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
     # --- map
     def to_ego(
         polylines: list[list[tuple[float, float]]], field: str, key: str, min_pts: int
-    ) -> Any:
-        """Polylines (map frame) -> ego frame without consecutive duplicates, all in one pass;
-        the first bad one (in order) raises, naming ("map", field, i, key)."""
+    ) -> tuple[list[NDArrayF64], list[int]]:
+        """Polylines (map frame) -> ego frame without consecutive duplicates, all in one pass,
+        and the indices of the degenerate ones (fewer than ``min_pts`` distinct points); one
+        over ``max_points`` raises, naming ("map", field, i, key)."""
         if not polylines:
-            return []
+            return [], []
         lens = np.array([len(p) for p in polylines])
+        over = np.flatnonzero(lens > limits.max_points)
+        if len(over):
+            i = int(over[0])
+            loc = ("map", field, i, key)
+            raise RequestError.single(loc, f"at most {limits.max_points} points, got {lens[i]}")
         flat = np.asarray([pt for p in polylines for pt in p], dtype=np.float64).reshape(-1, 2)
         ego = pose.inverse_transform_points(flat)
         starts = np.concatenate(([0], np.cumsum(lens)[:-1]))
@@ -264,22 +280,29 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
         keep[1:] = np.linalg.norm(np.diff(ego, axis=0), axis=1) > DEDUPE_EPS
         keep[starts] = True  # each polyline's first point
         distinct = np.add.reduceat(keep, starts)
-        bad = np.flatnonzero((lens > limits.max_points) | (distinct < min_pts))
-        if len(bad):
-            i = int(bad[0])
-            loc = ("map", field, i, key)
-            if lens[i] > limits.max_points:
-                raise RequestError.single(loc, f"at most {limits.max_points} points, got {lens[i]}")
-            raise RequestError.single(loc, f"needs at least {min_pts} distinct points")
-        return np.split(ego[keep], np.cumsum(distinct)[:-1])
+        return np.split(ego[keep], np.cumsum(distinct)[:-1]), np.flatnonzero(
+            distinct < min_pts
+        ).tolist()
+
+    def dropped(what: str, bad: list[int], why: str, action: str = "dropped") -> None:
+        """One warning per map list for its degenerate elements (the first 8 indices named)."""
+        if bad:
+            shown = ", ".join(str(i) for i in bad[:8]) + (", ..." if len(bad) > 8 else "")
+            n = len(bad)
+            warnings.append(
+                f"{what}: {n} degenerate element{'s' if n > 1 else ''} {action} ({why}): {shown}"
+            )
 
     m = req.map
-    if len(m.route) > limits.max_routes:
+    route_all, route_bad = to_ego([r.centerline for r in m.route], "route", "centerline", 2)
+    if len(route_bad) == len(route_all):  # no usable reference line: planning is impossible
         raise RequestError.single(
-            ("map", "route"), f"at most {limits.max_routes} route lines, got {len(m.route)}"
+            ("map", "route", route_bad[0], "centerline"), "needs at least 2 distinct points"
         )
-    route_points = to_ego([r.centerline for r in m.route], "route", "centerline", 2)
-    for i, pts in enumerate(route_points):  # each is resampled every 0.5 m: bound its length
+    dropped("map.route", route_bad, "fewer than 2 distinct points")
+    route_keep = sorted(set(range(len(route_all))) - set(route_bad))
+    route_points = [route_all[i] for i in route_keep]
+    for i, pts in zip(route_keep, route_points, strict=True):  # resampled every 0.5 m
         length = float(arc_length(pts)[-1])
         if length > POLYLINE_LENGTH_LIMIT_M:
             raise RequestError.single(
@@ -287,13 +310,36 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
                 f"at most {POLYLINE_LENGTH_LIMIT_M:g} m long, got {length:.0f} m",
             )
     routes = [ReferenceLine.from_points(p) for p in route_points]
-    limits_v = np.array([r.speed_limit or DEFAULT_SPEED_LIMIT for r in m.route], dtype=np.float64)
+    limits_v = np.array(
+        [m.route[i].speed_limit or DEFAULT_SPEED_LIMIT for i in route_keep], dtype=np.float64
+    )
 
     budget = limits.max_polylines - len(routes)
-    lanes = to_ego([x.centerline for x in m.lanes], "lanes", "centerline", 2)
-    cws = to_ego([x.polygon for x in m.crosswalks], "crosswalks", "polygon", 3)
-    obs = to_ego([x.polygon for x in m.static_obstacles], "static_obstacles", "polygon", 3)
-    lights = to_ego([x.stop_line for x in m.traffic_lights], "traffic_lights", "stop_line", 2)
+    lanes, lanes_bad = to_ego([x.centerline for x in m.lanes], "lanes", "centerline", 2)
+    cws, cws_bad = to_ego([x.polygon for x in m.crosswalks], "crosswalks", "polygon", 3)
+    obs, obs_bad = to_ego([x.polygon for x in m.static_obstacles], "static_obstacles", "polygon", 3)
+    lights, lights_bad = to_ego(
+        [x.stop_line for x in m.traffic_lights], "traffic_lights", "stop_line", 2
+    )
+    dropped("map.lanes", lanes_bad, "fewer than 2 distinct points")
+    dropped("map.crosswalks", cws_bad, "fewer than 3 distinct points")
+    dropped("map.traffic_lights", lights_bad, "a stop line of zero length")
+    # a degenerate obstacle outline is still something in the way: kept as the small polygon
+    # around its points (an obstacle dropped would be one the planner drives into)
+    for i in obs_bad:
+        obs[i] = enclosing_polygon(_inflate(obs[i], DEGENERATE_OBSTACLE_M), 8)
+    dropped(
+        "map.static_obstacles",
+        obs_bad,
+        "fewer than 3 distinct points",
+        f"kept as the 8-gon {DEGENERATE_OBSTACLE_M:g} m around their points",
+    )
+    usable = {
+        "map.lanes": set(lanes_bad),
+        "map.crosswalks": set(cws_bad),
+        "map.traffic_lights": set(lights_bad),
+        "map.static_obstacles": set(),
+    }
 
     def nearest(polys: list[NDArrayF64]) -> NDArrayF64:
         if not polys:
@@ -308,8 +354,9 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
     ]
     kept: dict[str, list[int]] = {}
     for name, polys in groups:  # obstacles and lights have priority over context lanes
-        k = _clip_nearest(polys, nearest(polys), max(budget, 0), name, warnings)
-        kept[name] = k
+        idx = [i for i in range(len(polys)) if i not in usable[name]]
+        k = _clip_nearest(idx, nearest([polys[i] for i in idx]), max(budget, 0), name, warnings)
+        kept[name] = [idx[j] for j in k]
         budget -= len(k)
 
     n_max = limits.max_obstacle_vertices
@@ -336,7 +383,7 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
         agent_mask=agent_mask,
         agent_types=agent_types,
         agent_sizes=agent_sizes,
-        route_ids=[r.id for r in m.route],
+        route_ids=[m.route[i].id for i in route_keep],
         route_points=route_points,
         routes=routes,
         route_speed_limits=limits_v,
@@ -350,4 +397,5 @@ def _build(req: PlanRequest, limits: ContextLimits) -> DrivingContext:
         obstacle_ids=[m.static_obstacles[i].id for i in kept["map.static_obstacles"]],
         obstacles=[obs[i] for i in kept["map.static_obstacles"]],
         warnings=warnings,
+        route_source=np.array(route_keep, dtype=np.int64),
     )

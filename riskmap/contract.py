@@ -9,6 +9,12 @@ Validation is strict: rows have exactly their columns, numbers are finite and wi
 bounds (``COORD_LIMIT_M`` ... ``VELOCITY_LIMIT_MPS``), ``t`` strictly increases, enum values are
 known, and unknown fields are rejected (a typo is an error, not a
 silently ignored option). Every failure is reported with its location in the document.
+
+Every list is bounded (``MAX_AGENTS``, ``MAX_ROUTES``, ``MAX_MAP_ELEMENTS``,
+``MAX_POLYLINE_POINTS``, ``MAX_HISTORY_ROWS``) and so is every string, so that the schema says how
+large a request can be and an oversize list fails before its items are validated. The service
+decodes bodies straight into these constraints (:mod:`riskmap.wire`); :func:`parse_request`
+validates an already decoded document.
 """
 
 from __future__ import annotations
@@ -38,6 +44,16 @@ EGO_T0_TOLERANCE = 1e-3  # s: the last ego row must have |t| <= this
 AGENT_T_TOLERANCE = 1e-6  # s: agent rows must have t <= this
 MIN_SAMPLES, MAX_SAMPLES = 10, 2500
 
+# Sizes of the lists of a request (a longer list is a 422 at the list, before its items are read).
+# The service keeps the nearest ``max_agents`` / ``max_polylines`` of what a request lists
+# (settings, 128 / 256 by default); these are the hard bounds above them.
+MAX_AGENTS = 1024  # agents listed
+MAX_ROUTES = 8  # reference lines (each gets its own lattice, so the count multiplies the work)
+MAX_MAP_ELEMENTS = 1024  # per list of map.lanes / crosswalks / traffic_lights / static_obstacles
+MAX_POLYLINE_POINTS = 2000  # points of one centreline or polygon
+MAX_ID_CHARS = 128
+MAX_REQUEST_ID_CHARS = 256
+
 # Magnitude bounds of every number in a request: finite is not enough, a coordinate of 1e300
 # (or a 1e7 m long route) is no place a vehicle drives and would overflow the geometry or ask
 # for gigabytes of resampled points; such a request is a 422 naming the field.
@@ -52,6 +68,12 @@ Time = Annotated[float, Field(ge=-TIME_LIMIT_S, le=TIME_LIMIT_S)]
 Yaw = Annotated[float, Field(ge=-YAW_LIMIT_RAD, le=YAW_LIMIT_RAD)]
 Velocity = Annotated[float, Field(ge=-VELOCITY_LIMIT_MPS, le=VELOCITY_LIMIT_MPS)]
 StateRow = tuple[Time, Coordinate, Coordinate, Yaw, Velocity, Velocity]
+# the t column of ego rows (the last is t == 0) and agent rows (t <= 0) bounded in the schema too
+EgoTime = Annotated[float, Field(ge=-TIME_LIMIT_S, le=1e-3)]
+AgentTime = Annotated[float, Field(ge=-TIME_LIMIT_S, le=1e-6)]
+EgoRow = tuple[EgoTime, Coordinate, Coordinate, Yaw, Velocity, Velocity]
+AgentRow = tuple[AgentTime, Coordinate, Coordinate, Yaw, Velocity, Velocity]
+Id = Annotated[str, Field(min_length=1, max_length=MAX_ID_CHARS)]
 Point = tuple[Coordinate, Coordinate]
 PositiveLength = Annotated[float, Field(gt=0.0, le=30.0)]
 
@@ -78,7 +100,7 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=False)
 
 
-def _check_rows_increasing(rows: list[StateRow]) -> list[StateRow]:
+def _check_rows_increasing(rows: list[Any]) -> list[Any]:
     for i in range(1, len(rows)):
         if not rows[i][0] > rows[i - 1][0]:
             raise ValueError(
@@ -93,11 +115,12 @@ def _check_rows_increasing(rows: list[StateRow]) -> list[StateRow]:
 class EgoState(_Strict):
     length: PositiveLength = Field(description="Box length, m.")
     width: PositiveLength = Field(description="Box width, m.")
-    states: list[StateRow] = Field(
+    states: list[EgoRow] = Field(
         min_length=1,
         max_length=MAX_HISTORY_ROWS,
         description=(
-            "1 to 16 rows [t, x, y, yaw, vx, vy] of the box centre, t increasing, last t == 0."
+            "1 to 16 rows [t, x, y, yaw, vx, vy] of the box centre, t strictly increasing, "
+            "the last with |t| <= 1e-3 (now)."
         ),
     )
 
@@ -105,62 +128,70 @@ class EgoState(_Strict):
 
     @field_validator("states")
     @classmethod
-    def _last_row_now(cls, rows: list[StateRow]) -> list[StateRow]:
+    def _last_row_now(cls, rows: list[EgoRow]) -> list[EgoRow]:
         if abs(rows[-1][0]) > EGO_T0_TOLERANCE:
             raise ValueError(f"the last ego row must have t == 0, got t={rows[-1][0]!r}")
         return rows
 
 
 class Agent(_Strict):
-    id: str = Field(min_length=1, max_length=128)
+    id: Id
     type: AgentType = AgentType.unknown
     length: PositiveLength
     width: PositiveLength
-    states: list[StateRow] = Field(min_length=1, max_length=MAX_HISTORY_ROWS)
+    states: list[AgentRow] = Field(
+        min_length=1,
+        max_length=MAX_HISTORY_ROWS,
+        description="1 to 16 rows [t, x, y, yaw, vx, vy], t strictly increasing, every t <= 0.",
+    )
 
     _rows = field_validator("states")(_check_rows_increasing)
 
     @field_validator("states")
     @classmethod
-    def _not_future(cls, rows: list[StateRow]) -> list[StateRow]:
+    def _not_future(cls, rows: list[AgentRow]) -> list[AgentRow]:
         if rows[-1][0] > AGENT_T_TOLERANCE:
             raise ValueError(f"agent rows must have t <= 0, got t={rows[-1][0]!r}")
         return rows
 
 
 class RouteLine(_Strict):
-    id: str = Field(min_length=1, max_length=128)
-    centerline: list[Point] = Field(min_length=2)
+    id: Id
+    centerline: list[Point] = Field(min_length=2, max_length=MAX_POLYLINE_POINTS)
     speed_limit: float | None = Field(default=None, gt=0.0, le=70.0, description="m/s")
 
 
 class Lane(_Strict):
-    id: str = Field(min_length=1, max_length=128)
-    centerline: list[Point] = Field(min_length=2)
+    id: Id
+    centerline: list[Point] = Field(min_length=2, max_length=MAX_POLYLINE_POINTS)
 
 
 class Crosswalk(_Strict):
-    id: str = Field(min_length=1, max_length=128)
-    polygon: list[Point] = Field(min_length=3)
+    id: Id
+    polygon: list[Point] = Field(min_length=3, max_length=MAX_POLYLINE_POINTS)
 
 
 class TrafficLight(_Strict):
-    id: str = Field(min_length=1, max_length=128)
+    id: Id
     stop_line: list[Point] = Field(min_length=2, max_length=2)
     state: LightState = LightState.unknown
 
 
 class StaticObstacle(_Strict):
-    id: str = Field(min_length=1, max_length=128)
-    polygon: list[Point] = Field(min_length=3)
+    id: Id
+    polygon: list[Point] = Field(min_length=3, max_length=MAX_POLYLINE_POINTS)
 
 
 class MapContext(_Strict):
-    route: list[RouteLine] = Field(min_length=1, description="Current lane first, then neighbours.")
-    lanes: list[Lane] = Field(default_factory=list)
-    crosswalks: list[Crosswalk] = Field(default_factory=list)
-    traffic_lights: list[TrafficLight] = Field(default_factory=list)
-    static_obstacles: list[StaticObstacle] = Field(default_factory=list)
+    route: list[RouteLine] = Field(
+        min_length=1, max_length=MAX_ROUTES, description="Current lane first, then neighbours."
+    )
+    lanes: list[Lane] = Field(default_factory=list, max_length=MAX_MAP_ELEMENTS)
+    crosswalks: list[Crosswalk] = Field(default_factory=list, max_length=MAX_MAP_ELEMENTS)
+    traffic_lights: list[TrafficLight] = Field(default_factory=list, max_length=MAX_MAP_ELEMENTS)
+    static_obstacles: list[StaticObstacle] = Field(
+        default_factory=list, max_length=MAX_MAP_ELEMENTS
+    )
 
 
 ReturnLevel = Literal["trajectory", "summary", "full"]
@@ -177,9 +208,13 @@ class PlanOptions(_Strict):
 
 
 class PlanRequest(_Strict):
-    request_id: str | None = Field(default=None, max_length=256)
+    request_id: str | None = Field(default=None, max_length=MAX_REQUEST_ID_CHARS)
     ego: EgoState
-    agents: list[Agent] = Field(default_factory=list)
+    agents: list[Agent] = Field(
+        default_factory=list,
+        max_length=MAX_AGENTS,
+        description="Agent ids are unique within the request.",
+    )
     map: MapContext
     options: PlanOptions = Field(default_factory=PlanOptions)
 
@@ -193,14 +228,23 @@ class PlanRequest(_Strict):
         return self
 
 
+def is_validated(doc: Any) -> bool:
+    """True for a request that was validated already: a :class:`PlanRequest`, or the wire
+    decoder's own typed request (:func:`riskmap.wire.decode_request`)."""
+    return isinstance(doc, PlanRequest) or getattr(type(doc), "__plan_v1__", False)
+
+
 def parse_request(doc: Any) -> PlanRequest:
     """Validate a decoded plan-v1 document (a dict from JSON or msgpack).
 
+    A request validated already (:func:`is_validated`) is returned as it is.
+
     Raises:
-        RequestError: with one :class:`FieldIssue` per bad field, located in the document.
+        RequestError: with one :class:`FieldIssue` per bad field, located in the document (at
+            most ``MAX_ISSUES`` listed, the others counted).
     """
-    if isinstance(doc, PlanRequest):
-        return doc
+    if is_validated(doc):
+        return doc  # type: ignore[no-any-return]
     if not isinstance(doc, dict):
         raise RequestError.single((), f"the body must be an object, got {type(doc).__name__}")
     try:
@@ -209,13 +253,17 @@ def parse_request(doc: Any) -> PlanRequest:
         raise request_error_from_validation(exc) from None
 
 
+def field_issues(exc: ValidationError, prefix: tuple[str | int, ...] = ()) -> list[FieldIssue]:
+    """The issues of a pydantic ValidationError, their locations under ``prefix``."""
+    return [
+        FieldIssue((*prefix, *e["loc"]), e["msg"].removeprefix("Value error, "), e["type"])
+        for e in exc.errors(include_url=False, include_context=False, include_input=False)
+    ]
+
+
 def request_error_from_validation(exc: ValidationError) -> RequestError:
     """Turn a pydantic ValidationError into the core's typed error (locations kept)."""
-    issues = [
-        FieldIssue(tuple(e["loc"]), e["msg"].removeprefix("Value error, "), e["type"])
-        for e in exc.errors(include_url=False)
-    ]
-    return RequestError(issues)
+    return RequestError(field_issues(exc))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -297,4 +345,11 @@ class ErrorItem(BaseModel):
 
 class ErrorResponse(BaseModel):
     detail: str
-    errors: list[ErrorItem] = Field(default_factory=list)
+    errors: list[ErrorItem] = Field(
+        default_factory=list, max_length=20, description="At most 20 located errors."
+    )
+    errors_omitted: int | None = Field(
+        default=None,
+        ge=1,
+        description="Present when more errors were found than listed: how many more.",
+    )

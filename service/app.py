@@ -1,8 +1,10 @@
 """The application factory: ``create_app(settings) -> FastAPI`` (uvicorn: ``--factory``).
 
-Start-up (lifespan): load the model in a worker thread (a bad model folder fails start-up with
-its error), then warm up in the background: ``/healthz`` answers at once, ``/readyz`` answers
-503 until the warm-up's real plans are done, and plan requests meanwhile get 503 + Retry-After.
+Start-up (lifespan): load the model in a worker thread (a missing or bad model folder fails
+start-up with its error: uvicorn exits non-zero), then warm up in the background: ``/healthz``
+answers at once, ``/readyz`` answers 503 until the warm-up's real plans are done, and plan
+requests meanwhile get 503 + Retry-After. A warm-up that fails makes ``/healthz`` fail too.
+Shutdown (SIGTERM): ``service.lifecycle``.
 """
 
 from __future__ import annotations
@@ -19,8 +21,10 @@ from fastapi.openapi.utils import get_openapi
 
 import riskmap
 from riskmap.contract import API_VERSION, PlanRequest
+from service import lifecycle
 from service.api.main import api_router
 from service.errors import install_error_handlers, logger
+from service.guard import BufferBudget
 from service.metrics import PlanMetricsMiddleware, ServiceMetrics
 from service.pipeline import ConcurrencyLimiter
 from service.runtime import PlanningRuntime
@@ -72,7 +76,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        await anyio.to_thread.run_sync(runtime.load)
+        lifecycle.hook_signals()  # uvicorn's handlers are installed by now
+        try:
+            await anyio.to_thread.run_sync(runtime.load)
+        except Exception as exc:
+            logger.error("cannot start: %s", exc)
+            raise
         assert runtime.model is not None
         metrics.model_info.info({**runtime.model.ref, "kind": runtime.model.kind})
         warm = asyncio.create_task(
@@ -95,6 +104,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.runtime = runtime
     app.state.limiter = limiter
+    app.state.buffer_budget = BufferBudget(settings.max_buffered_bytes)
     app.state.metrics = metrics
     install_error_handlers(app)
     app.add_middleware(PlanMetricsMiddleware, metrics=metrics)

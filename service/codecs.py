@@ -2,8 +2,10 @@
 
 Requests: ``Content-Type: application/json`` or ``application/msgpack`` (also
 ``application/x-msgpack``); parameters such as ``; charset=utf-8`` are ignored, anything else is
-unsupported (415). msgpack is decoded with size limits and no extension types (the timestamp
-extension included): only the plain JSON data model travels.
+unsupported (415). Plan bodies are decoded by :func:`riskmap.wire.decode_request` (msgspec, typed
+and bounded by the contract). :func:`decode` is the generic decoder of a plain document: msgpack
+with the contract's maxima as limits (``DECODE_LIMITS``) and no extension types (the timestamp
+extension included), JSON with orjson (>= 3.9.15, whose parser limits nesting to 1024 levels).
 
 Responses: encoded as the request was, unless ``Accept`` prefers the other encoding. ``Accept``
 is parsed per RFC 9110: media ranges with q-values, ``type/*`` and ``*/*``; the most specific
@@ -20,6 +22,24 @@ from typing import Any
 
 import msgpack
 import orjson
+
+from riskmap.contract import (
+    MAX_AGENTS,
+    MAX_MAP_ELEMENTS,
+    MAX_POLYLINE_POINTS,
+    MAX_REQUEST_ID_CHARS,
+)
+from riskmap.errors import MalformedBodyError
+
+# msgpack limits from the contract's maxima: the longest list, the widest object (PlanRequest
+# has 5 keys, none more than 6), the longest string in UTF-8 bytes, and no binary values
+DECODE_LIMITS: dict[str, int] = {
+    "max_array_len": max(MAX_AGENTS, MAX_MAP_ELEMENTS, MAX_POLYLINE_POINTS),
+    "max_map_len": 16,
+    "max_str_len": 4 * MAX_REQUEST_ID_CHARS,
+    "max_bin_len": 0,
+    "max_ext_len": 0,  # the timestamp extension bypasses ext_hook: refuse every extension
+}
 
 
 class Encoding(StrEnum):
@@ -40,10 +60,6 @@ SUPPORTED_TYPES = ", ".join(MEDIA_TYPES)
 
 class UnsupportedMediaTypeError(ValueError):
     """The request's Content-Type is not one of :data:`MEDIA_TYPES` (answered 415)."""
-
-
-class MalformedBodyError(ValueError):
-    """The body is not well-formed JSON / msgpack (answered 400)."""
 
 
 class _ExtensionTypeError(ValueError):
@@ -181,7 +197,7 @@ def decode(raw: bytes, encoding: Encoding, max_bytes: int) -> Any:
 
     JSON: orjson (rejects NaN and Infinity tokens and numbers that overflow a double).
     msgpack: strings as str, map keys must be strings, no extension types, one object and no
-    trailing bytes.
+    trailing bytes, at most ``DECODE_LIMITS`` long lists, maps and strings.
 
     Raises:
         MalformedBodyError: the body is not one well-formed document.
@@ -196,7 +212,7 @@ def decode(raw: bytes, encoding: Encoding, max_bytes: int) -> Any:
         strict_map_key=True,
         ext_hook=_reject_ext,
         max_buffer_size=max(max_bytes, len(raw)),
-        max_ext_len=0,  # the timestamp extension bypasses ext_hook: refuse every extension
+        **DECODE_LIMITS,
     )
     try:
         unpacker.feed(raw)
@@ -255,6 +271,7 @@ def close_document(doc: OpenDocument, key: str, value: Any) -> bytes:
 
 
 __all__ = [
+    "DECODE_LIMITS",
     "JSON",
     "JSON_TYPE",
     "MEDIA_TYPES",

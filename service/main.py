@@ -3,9 +3,25 @@
 from __future__ import annotations
 
 import os
+from typing import Any
 
 from service import apply_thread_env
 from service.settings import Settings
+
+
+def uvicorn_options(settings: Settings) -> dict[str, Any]:
+    """uvicorn's settings from ours: keep-alive, the connection limit, the lame duck and the
+    graceful-shutdown bounds, and the guarded HTTP protocol (header and slow-reader timeouts,
+    ``service.guard``)."""
+    from service.guard import http_protocol
+
+    return {
+        "timeout_keep_alive": settings.keep_alive_s,
+        "limit_concurrency": settings.max_connections,
+        "timeout_lame_duck": settings.lame_duck_s,
+        "timeout_graceful_shutdown": settings.graceful_shutdown_s,
+        "http": http_protocol(),
+    }
 
 
 def serve(host: str | None = None, port: int | None = None, workers: int | None = None) -> int:
@@ -15,7 +31,8 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
 
     The threads-per-session setting (``RISKMAP_THREADS``) is exported as ``OMP_NUM_THREADS``
     and friends first, so that every worker's numpy and onnxruntime start with it. Every other
-    setting is read from ``RISKMAP_*`` variables by each worker.
+    setting is read from ``RISKMAP_*`` variables by each worker. After SIGTERM uvicorn re-raises
+    the signal once the requests in flight are answered (exit status -15 / 143: drained).
     """
     settings = Settings()
     host = settings.host if host is None else host
@@ -32,6 +49,7 @@ def serve(host: str | None = None, port: int | None = None, workers: int | None 
         port=port,
         workers=workers,
         log_level="info",
+        **uvicorn_options(settings),
     )
     return 0
 
@@ -42,4 +60,4 @@ def main() -> int:
     return serve(host=s.host, port=s.port, workers=s.workers)
 
 
-__all__ = ["main", "serve"]
+__all__ = ["main", "serve", "uvicorn_options"]

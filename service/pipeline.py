@@ -1,8 +1,11 @@
 """The HTTP side of one plan request: negotiation, body limits, load shedding, the thread hop.
 
-Order of the checks (cheap first; the body is read only when it can be planned):
-415 unsupported Content-Type -> 413 by Content-Length -> 503 warming up / overloaded ->
-413 while streaming the body -> (in a worker thread) 400 malformed -> 422 invalid -> plan.
+Order of the checks (cheap first): 415 unsupported Content-Type -> 413 by Content-Length ->
+503 warming up / shutting down -> the body, read within ``body_timeout_s`` (408) and
+``max_body_bytes`` (413 while streaming), the worker's bodies in reading within
+``max_buffered_bytes`` (503) -> 503 overloaded (a plan slot is taken only once the whole body
+has arrived, so that slow clients never hold one) -> (in a worker thread) 400 malformed ->
+422 invalid -> plan.
 """
 
 from __future__ import annotations
@@ -11,12 +14,14 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+import anyio
 import anyio.to_thread
 from starlette.requests import ClientDisconnect, Request
 from starlette.responses import Response
 
-from service import codecs
+from service import codecs, lifecycle
 from service.errors import ServiceError, logger
+from service.guard import BufferBudget
 from service.metrics import ServiceMetrics
 from service.runtime import PlanningRuntime
 
@@ -71,21 +76,50 @@ def check_content_length(request: Request, limit: int) -> None:
         raise ServiceError(413, f"request body of {size} bytes is over the limit of {limit} bytes")
 
 
-async def read_body(request: Request, limit: int) -> bytes:
-    """The body, read chunk by chunk; stops with 413 as soon as it passes ``limit`` bytes
-    (chunked bodies without Content-Length included)."""
+CLOSE = {"Connection": "close"}  # the rest of an unread body must not be parsed as a request
+
+
+async def read_body(
+    request: Request,
+    limit: int,
+    timeout_s: float = 3600.0,
+    budget: BufferBudget | None = None,
+    retry_after_s: int = 1,
+) -> bytes:
+    """The body, read chunk by chunk within ``timeout_s`` (else 408); stops with 413 as soon as
+    it passes ``limit`` bytes (chunked bodies without Content-Length included), and with 503
+    where the worker's ``budget`` of buffered bytes has no room for the next chunk."""
     chunks: list[bytes] = []
     size = 0
     try:
-        async for chunk in request.stream():
-            size += len(chunk)
-            if size > limit:
-                raise ServiceError(
-                    413, f"request body is over the limit of {limit} bytes (stopped reading)"
-                )
-            chunks.append(chunk)
+        with anyio.fail_after(timeout_s):
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > limit:
+                    raise ServiceError(
+                        413,
+                        f"request body is over the limit of {limit} bytes (stopped reading)",
+                        headers=CLOSE,
+                    )
+                if budget is not None and not budget.take(len(chunk)):
+                    size -= len(chunk)
+                    raise ServiceError(
+                        503,
+                        f"busy: this worker holds {budget.held} bytes of request bodies being read",
+                        headers={"Retry-After": str(retry_after_s), **CLOSE},
+                    )
+                chunks.append(chunk)
+    except TimeoutError:
+        raise ServiceError(
+            408,
+            f"the request body did not arrive within {timeout_s:g} s ({size} bytes received)",
+            headers=CLOSE,
+        ) from None
     except ClientDisconnect:
         raise ServiceError(400, "the client disconnected before sending the whole body") from None
+    finally:
+        if budget is not None:
+            budget.give(size)
     return b"".join(chunks)
 
 
@@ -110,8 +144,17 @@ async def handle_plan(
     resp_neg = codecs.negotiate(request.headers.get("accept"), req_neg)
     check_content_length(request, settings.max_body_bytes)
     retry = {"Retry-After": str(settings.retry_after_s)}
+    if lifecycle.shutting_down():
+        raise ServiceError(503, "the service is shutting down", headers={**retry, **CLOSE})
     if not runtime.ready:
         raise ServiceError(503, "the service is warming up", headers=retry)
+    raw = await read_body(
+        request,
+        settings.max_body_bytes,
+        settings.body_timeout_s,
+        request.app.state.buffer_budget,
+        settings.retry_after_s,
+    )
     with limiter.slot() as acquired:
         if not acquired:
             metrics.shed.inc()
@@ -120,7 +163,6 @@ async def handle_plan(
                 f"overloaded: {limiter.limit} plans already in flight on this worker",
                 headers=retry,
             )
-        raw = await read_body(request, settings.max_body_bytes)
         try:
             outcome = await anyio.to_thread.run_sync(
                 runtime.process, raw, req_neg, resp_neg, t_start

@@ -1,8 +1,10 @@
 """The planning runtime of one worker: the model, the sample-rate estimate and the plan pipeline.
 
 The model is loaded once at start-up (:func:`load_model`) and warmed up with a few real plans of
-a synthetic scene before ``/readyz`` says ready. Without a manifest the model is the hand-set cost
-with the constant-velocity predictor (:class:`HandsetModel`). A learned model is an ONNX folder:
+a synthetic scene before ``/readyz`` says ready. The service fails closed: the learned model of
+``settings.model_dir`` unless the hand-set cost with the constant-velocity predictor
+(:class:`HandsetModel`) is asked for by name (``RISKMAP_MODEL=handset``); a missing or unreadable
+folder or manifest refuses to start. A learned model is an ONNX folder:
 ``settings.model_dir/manifest.json`` lists its files with their sha256 (verified at start-up; a
 mismatch refuses to start) and names a ``format`` whose adapter (:func:`register_adapter`) turns
 a :class:`~riskmap.context.DrivingContext` into the sessions' inputs and their outputs into a
@@ -30,12 +32,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from riskmap.context import DrivingContext
-from riskmap.contract import RISK_COMPONENTS, parse_request
+from riskmap.contract import RISK_COMPONENTS
 from riskmap.cost import CHANNELS, CostParams, default_params
-from riskmap.errors import RequestError
+from riskmap.errors import MalformedBodyError, RequestError
 from riskmap.planner import HANDSET_MODEL, build_response, plan, stage_ms
 from riskmap.prediction import Prediction, constant_velocity
 from riskmap.synthetic import LANE_WIDTH, straight_road
+from riskmap.wire import decode_request
 from service import codecs
 from service.errors import ServiceError, logger
 from service.settings import Settings
@@ -126,7 +129,7 @@ class HandsetModel:
                 "no learned model is loaded: plans use the hand-set cost and the "
                 f"constant-velocity predictor ({self.reason})"
             ),
-            "model_dir": str(self.model_dir),
+            "model_dir": None,
             "manifest": None,
         }
 
@@ -319,15 +322,25 @@ class OnnxModel:
 
 
 def load_model(settings: Settings) -> PlanningModel:
-    """The model ``settings.model_dir`` describes; hand-set where it has no manifest.json.
+    """The model the settings name: the hand-set one where ``settings.model`` is ``handset``,
+    else the learned model of ``settings.model_dir``.
 
     Raises:
-        ModelLoadError: a manifest exists but cannot be served as it is.
+        ModelLoadError: the folder or its manifest is missing or unreadable, or it cannot be
+            served as it is (the service fails closed rather than plan with another model).
     """
+    if settings.model == "handset":
+        return HandsetModel(settings.model_dir, "RISKMAP_MODEL=handset")
     model_dir = settings.model_dir
+    hint = (
+        "point RISKMAP_MODEL_DIR at a model folder, or set RISKMAP_MODEL=handset to plan with "
+        "the hand-set cost and the constant-velocity predictor"
+    )
+    if not model_dir.is_dir():
+        raise ModelLoadError(f"model folder {model_dir} does not exist or is no folder: {hint}")
     manifest_path = model_dir / MANIFEST_NAME
     if not manifest_path.is_file():
-        return HandsetModel(model_dir, f"no {MANIFEST_NAME} in {model_dir}")
+        raise ModelLoadError(f"model folder {model_dir} has no {MANIFEST_NAME}: {hint}")
     return OnnxModel(model_dir, Manifest.load(manifest_path), settings.threads)
 
 
@@ -498,6 +511,12 @@ class PlanningRuntime:
     def ready(self) -> bool:
         return self._ready.is_set()
 
+    @property
+    def alive(self) -> bool:
+        """False once the warm-up failed: the worker will never be ready (liveness fails, so
+        that an orchestrator restarts it rather than wait forever)."""
+        return self.warmup_error is None or self._closed.is_set()
+
     def load(self) -> None:
         """Load the model (raises :class:`ModelLoadError`: the worker must not start)."""
         self.model = load_model(self.settings)
@@ -522,7 +541,7 @@ class PlanningRuntime:
         except Exception as exc:
             self.warmup_error = f"{type(exc).__name__}: {exc}"
             if not self._closed.is_set():
-                logger.exception("warm-up failed; the worker stays not ready")
+                logger.exception("warm-up failed; the worker stays not ready and /healthz fails")
                 return
         if self._closed.is_set():
             logger.info("warm-up stopped: the worker is shutting down")
@@ -553,7 +572,8 @@ class PlanningRuntime:
         from there. Blocking: call it off the event loop.
 
         Raises:
-            ServiceError: 400 (malformed body) or 422 (invalid request, every bad field named).
+            ServiceError: 400 (malformed body) or 422 (invalid request, the bad fields named, at
+                most ``riskmap.errors.MAX_ISSUES``), its body encoded here (off the event loop).
         """
         model = self.model
         if model is None:
@@ -561,15 +581,13 @@ class PlanningRuntime:
         s = self.settings
         t0 = time.perf_counter()
         try:
-            doc = codecs.decode(raw, request.encoding, s.max_body_bytes)
-        except codecs.MalformedBodyError as exc:
-            raise ServiceError(400, str(exc)) from None
-        try:
-            req = parse_request(doc)
+            req = decode_request(raw, request.encoding)
             t1 = time.perf_counter()
             ctx = DrivingContext.from_request(req, self.limits)
+        except MalformedBodyError as exc:
+            raise ServiceError(400, str(exc)).encoded(response) from None
         except RequestError as exc:
-            raise ServiceError.from_request_error(exc) from None
+            raise ServiceError.from_request_error(exc).encoded(response) from None
         t2 = time.perf_counter()
         inference = model.infer(ctx)
         t3 = time.perf_counter()
@@ -612,6 +630,14 @@ class PlanningRuntime:
             warnings=warnings,
         )
         out.pop("timing_ms", None)
+        if (
+            out.get("samples")
+            and len(ctx.route_source)
+            and ctx.route_source.tolist() != list(range(len(ctx.routes)))
+        ):  # a degenerate route line was dropped: index the request's map.route
+            out["samples"]["route_index"] = ctx.route_source[
+                np.asarray(out["samples"]["route_index"], dtype=np.int64)
+            ].tolist()
         head = codecs.encode_open(out, response.encoding)
         t5 = time.perf_counter()
         timing = stage_ms(
@@ -647,6 +673,7 @@ class PlanningRuntime:
         rate = self.estimator.plan_ms_per_unit
         info.update(
             ready=self.ready,
+            alive=self.alive,
             warmup={"runs": s.warmup_runs, "total_ms": self.warmup_ms, "error": self.warmup_error},
             planning_ms_per_sample_unit=None if math.isnan(rate) else round(rate, 5),
             planning_ms_per_sample_unit_by_agents={
@@ -661,6 +688,8 @@ class PlanningRuntime:
                 "max_polylines": s.max_polylines,
                 "max_points": s.max_points,
                 "max_body_bytes": s.max_body_bytes,
+                "body_timeout_s": s.body_timeout_s,
+                "max_connections": s.max_connections,
             },
         )
         return info

@@ -42,6 +42,7 @@ def start_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[
 
     def _start(**env: str) -> Any:
         settings = {
+            "RISKMAP_MODEL": "handset",  # fail closed: the hand-set model only by name
             "RISKMAP_MODEL_DIR": str(empty_model),
             "RISKMAP_WARMUP_RUNS": "1",
             "RISKMAP_BUDGET_MS": "10000",

@@ -1,6 +1,6 @@
 """``clients.local_service``: the service launcher of the tests and benchmarks, with real
-processes (the hand-set model: ``RISKMAP_MODEL_DIR=""`` is the repository root, which has no
-manifest.json) and with services that cannot start."""
+processes (the hand-set model, asked for by name: ``RISKMAP_MODEL=handset``) and with services
+that cannot start."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from clients.local_service import (
 )
 from riskmap.planner import HANDSET_MODEL
 
-HANDSET = {"RISKMAP_MODEL_DIR": "", "RISKMAP_WARMUP_RUNS": "1", "RISKMAP_BUDGET_MS": "10000"}
+HANDSET = {"RISKMAP_MODEL": "handset", "RISKMAP_WARMUP_RUNS": "1", "RISKMAP_BUDGET_MS": "10000"}
 READY_S = 40.0
 
 

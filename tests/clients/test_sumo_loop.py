@@ -148,7 +148,12 @@ def handset_service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     log = tmp_path_factory.mktemp("sumo-loop-server") / "server.log"
     proc: subprocess.Popen[bytes]
     proc, port = launch(
-        {"RISKMAP_MODEL_DIR": str(empty), "RISKMAP_BUDGET_MS": "10000", "RISKMAP_WARMUP_RUNS": "1"},
+        {
+            "RISKMAP_MODEL": "handset",  # fail closed: the hand-set model only by name
+            "RISKMAP_MODEL_DIR": str(empty),
+            "RISKMAP_BUDGET_MS": "10000",
+            "RISKMAP_WARMUP_RUNS": "1",
+        },
         log,
     )
     url = f"http://127.0.0.1:{port}"

@@ -126,8 +126,8 @@ def _bad(mutate) -> RequestError:  # type: ignore[no-untyped-def]
             ("map", "traffic_lights", 0, "state"),
         ),
         (lambda d: d["ego"]["states"][-1].__setitem__(0, 0.5), ("ego", "states")),
-        (
-            lambda d: d["map"]["route"][0].__setitem__("centerline", [[1.0, 1.0], [1.0, 1.0]]),
+        (  # every route line degenerate: nothing to plan along (one of two is dropped instead)
+            lambda d: [r.update(centerline=[[1.0, 1.0], [1.0, 1.0]]) for r in d["map"]["route"]],
             ("map", "route", 0, "centerline"),
         ),
         # finite but beyond the physical bounds: the geometry would overflow or allocate GBs
@@ -174,5 +174,5 @@ def test_non_object_body() -> None:
 def test_too_many_route_lines_are_rejected() -> None:
     doc = straight_road(lanes=1)
     doc["map"]["route"] = doc["map"]["route"] * 9
-    with pytest.raises(RequestError, match="at most 8 route lines"):
+    with pytest.raises(RequestError, match="at most 8 items"):
         DrivingContext.from_request(doc)

@@ -41,11 +41,11 @@ STAGES = ("decode", "context", "inference", "planning", "encode", "total")
 
 
 @pytest.fixture(scope="module")
-def server(start_server: Callable[..., Server], tmp_path_factory: pytest.TempPathFactory) -> Server:
-    # the hand-set model (an empty model folder): these tests pin its documented parameters;
+def server(start_server: Callable[..., Server]) -> Server:
+    # the hand-set model (asked for by name): these tests pin its documented parameters;
     # the committed learned model is served in test_service_default_model.py
     return start_server(
-        RISKMAP_MODEL_DIR=str(tmp_path_factory.mktemp("no-model")),
+        RISKMAP_MODEL="handset",
         RISKMAP_MAX_BODY_BYTES=str(BODY_LIMIT),
         RISKMAP_MAX_AGENTS=str(MAX_AGENTS),
         RISKMAP_BUDGET_MS="1000",

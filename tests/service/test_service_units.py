@@ -209,11 +209,25 @@ def write_model(folder: Path, fmt: str = "test-identity", corrupt: bool = False)
     return folder
 
 
-def test_no_manifest_means_handset(tmp_path: Path) -> None:
-    model = load_model(Settings(model_dir=tmp_path / "absent"))
+def test_missing_model_folder_or_manifest_fails_closed(tmp_path: Path) -> None:
+    """(Issue 20: this used to fall back to the hand-set model.) A missing folder, a folder
+    without a manifest and an unreadable manifest are start-up errors naming the way out; the
+    hand-set model comes only by name."""
+    with pytest.raises(ModelLoadError, match=r"does not exist.*RISKMAP_MODEL=handset"):
+        load_model(Settings(model_dir=tmp_path / "absent"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ModelLoadError, match=r"has no manifest\.json"):
+        load_model(Settings(model_dir=tmp_path / "empty"))
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "manifest.json").write_text("{not json")
+    with pytest.raises(ModelLoadError, match="cannot read the model manifest"):
+        load_model(Settings(model_dir=tmp_path / "bad"))
+    model = load_model(Settings(model="handset", model_dir=tmp_path / "absent"))
     assert isinstance(model, HandsetModel)
     assert model.describe()["kind"] == "handset"
+    assert "RISKMAP_MODEL=handset" in model.describe()["note"]
     assert Settings().model_dir == REPO_ROOT / "models" / "default"
+    assert Settings().model == "learned"
 
 
 def test_sha256_mismatch_is_refused(tmp_path: Path) -> None:
