@@ -403,8 +403,12 @@ def decode_request(raw: bytes, encoding: str) -> Any:
     strict = _DECODERS[encoding][0]
     try:
         req = strict.decode(raw)
-    except msgspec.ValidationError:
-        pass
+    except msgspec.ValidationError as exc:
+        message = str(exc)
+        if message.startswith("Expected `array` of length <= "):
+            # a list over its bound (its items all valid, or it had failed at one): the same
+            # answer the error pass would give, without decoding the long list a second time
+            raise RequestError([_issue_from_msgspec(message)[0]]) from None
     except msgspec.DecodeError as exc:
         name = "JSON" if encoding == "json" else "msgpack"
         raise MalformedBodyError(f"malformed {name}: {_decode_message(str(exc))}") from None

@@ -5,8 +5,9 @@ lifespan; :func:`hook_signals`, called from the lifespan, chains a handler in fr
 marks the worker as shutting down and then hands the signal to uvicorn, which (after
 ``RISKMAP_LAME_DUCK_S``) stops accepting connections, lets the requests in flight finish within
 ``RISKMAP_GRACEFUL_SHUTDOWN_S`` and exits (re-raising the signal: exit status -15 / 143 is the
-drained case). From the signal on, ``/readyz`` answers 503 and new plan requests 503 +
-``Retry-After``; plans already in flight are answered.
+drained case). From the signal on, ``/readyz`` answers 503; during the lame duck plans are
+served as usual (a balancer that has not yet seen the readiness change still sends them), and
+plans in flight are answered.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The HTTP side of one plan request: negotiation, body limits, load shedding, the thread hop.
 
 Order of the checks (cheap first): 415 unsupported Content-Type -> 413 by Content-Length ->
-503 warming up / shutting down -> the body, read within ``body_timeout_s`` (408) and
+503 warming up -> the body, read within ``body_timeout_s`` (408) and
 ``max_body_bytes`` (413 while streaming), the worker's bodies in reading within
 ``max_buffered_bytes`` (503) -> 503 overloaded (a plan slot is taken only once the whole body
 has arrived, so that slow clients never hold one) -> (in a worker thread) 400 malformed ->
@@ -19,7 +19,7 @@ import anyio.to_thread
 from starlette.requests import ClientDisconnect, Request
 from starlette.responses import Response
 
-from service import codecs, lifecycle
+from service import codecs
 from service.errors import ServiceError, logger
 from service.guard import BufferBudget
 from service.metrics import ServiceMetrics
@@ -144,8 +144,6 @@ async def handle_plan(
     resp_neg = codecs.negotiate(request.headers.get("accept"), req_neg)
     check_content_length(request, settings.max_body_bytes)
     retry = {"Retry-After": str(settings.retry_after_s)}
-    if lifecycle.shutting_down():
-        raise ServiceError(503, "the service is shutting down", headers={**retry, **CLOSE})
     if not runtime.ready:
         raise ServiceError(503, "the service is warming up", headers=retry)
     raw = await read_body(
