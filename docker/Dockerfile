@@ -16,13 +16,16 @@ ENV PIP_NO_CACHE_DIR=1 \
 
 WORKDIR /src
 
-# Dependencies first (their own layer, rebuilt only when pyproject.toml changes): the core
-# dependencies plus the serve extra, read from pyproject.toml, never torch/onnx/SUMO/pyarrow.
+# Dependencies first (their own layer, rebuilt only when pyproject.toml or the constraints
+# change): the core dependencies plus the serve extra, read from pyproject.toml, never
+# torch/onnx/SUMO/pyarrow, at the exact versions of requirements/constraints.txt (`./dev lock`).
 COPY pyproject.toml README.md ./
+COPY requirements/constraints.txt requirements/
 RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; print('\n'.join(p['dependencies'] + p['optional-dependencies']['serve']))" > /tmp/requirements.txt \
  && cat /tmp/requirements.txt \
  && python -m venv /opt/venv \
- && /opt/venv/bin/pip install -r /tmp/requirements.txt
+ && /opt/venv/bin/pip install -c requirements/constraints.txt -r /tmp/requirements.txt \
+ && /opt/venv/bin/pip freeze
 
 # The project itself, as a wheel (no dependencies: they are in the venv already).
 COPY . .

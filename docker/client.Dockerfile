@@ -14,7 +14,7 @@ ENV PIP_NO_CACHE_DIR=1 \
 WORKDIR /src
 COPY . .
 RUN python -m venv /opt/venv \
- && /opt/venv/bin/pip install ".[client]" \
+ && /opt/venv/bin/pip install -c requirements/constraints.txt ".[client]" \
  && /opt/venv/bin/python -m pip uninstall -q -y pip setuptools \
  && find /opt/venv -depth -type d -name tests -path '*/site-packages/*' -exec rm -rf {} +
 

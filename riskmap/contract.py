@@ -157,7 +157,14 @@ class Agent(_Strict):
 
 class RouteLine(_Strict):
     id: Id
-    centerline: list[Point] = Field(min_length=2, max_length=MAX_POLYLINE_POINTS)
+    centerline: list[Point] = Field(
+        min_length=2,
+        max_length=MAX_POLYLINE_POINTS,
+        description=(
+            "At most 5000 m long. A line of fewer than 2 distinct points is dropped (with a "
+            "warning) while another line is usable."
+        ),
+    )
     speed_limit: float | None = Field(default=None, gt=0.0, le=70.0, description="m/s")
 
 

@@ -31,7 +31,7 @@ spec:
         prometheus.io/path: /metrics
     spec:
       automountServiceAccountToken: false
-      terminationGracePeriodSeconds: 30
+      terminationGracePeriodSeconds: 30 # >= RISKMAP_LAME_DUCK_S + RISKMAP_GRACEFUL_SHUTDOWN_S
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001 # the image's riskmap user
@@ -68,6 +68,18 @@ spec:
               value: "4"
             - name: RISKMAP_BUDGET_MS
               value: "100"
+            # SIGTERM: /readyz 503 and still serving for the lame duck (the endpoints drop the
+            # pod), then no new connections and the plans in flight drained within the graceful
+            # bound; 5 + 20 s fit terminationGracePeriodSeconds (30) with 5 s to spare
+            - name: RISKMAP_LAME_DUCK_S
+              value: "5"
+            - name: RISKMAP_GRACEFUL_SHUTDOWN_S
+              value: "20"
+            # slow clients: a body must arrive within 5 s (408), headers within 5 s
+            - name: RISKMAP_BODY_TIMEOUT_S
+              value: "5"
+            - name: RISKMAP_MAX_CONNECTIONS # per worker; uvicorn answers 503 beyond
+              value: "64"
             - name: RISKMAP_API_KEY # unset (open) unless the secret exists
               valueFrom:
                 secretKeyRef:
@@ -92,7 +104,8 @@ spec:
             periodSeconds: 2
             timeoutSeconds: 2
             failureThreshold: 60
-          # Ready once the warm-up plans are done (503 before, and if the warm-up failed).
+          # Ready once the warm-up plans are done (503 before, if the warm-up failed, and from
+          # SIGTERM on).
           readinessProbe:
             httpGet:
               path: /readyz
@@ -100,6 +113,8 @@ spec:
             periodSeconds: 5
             timeoutSeconds: 2
             failureThreshold: 2
+          # /healthz fails once the warm-up failed: the pod is restarted rather than left
+          # NotReady; an overloaded pod (503 on plans) stays alive.
           livenessProbe:
             httpGet:
               path: /healthz
@@ -107,10 +122,6 @@ spec:
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3
-          lifecycle:
-            preStop: # let the endpoints controller take the pod out of the Service first
-              exec:
-                command: ["sleep", "5"]
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true

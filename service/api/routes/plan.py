@@ -50,11 +50,18 @@ PLAN_RESPONSES: dict[int | str, dict[str, Any]] = {
     },
     400: _error("Malformed JSON or msgpack (NaN tokens, extension types, trailing bytes)."),
     401: _error("An API key is configured and the request did not carry it."),
+    408: _error("The body did not arrive within the body timeout (RISKMAP_BODY_TIMEOUT_S)."),
     413: _error("The body is over the size limit (checked before it is parsed)."),
     415: _error("Content-Type is neither JSON nor msgpack."),
-    422: _error("Invalid request: `errors` locates every bad field."),
+    422: _error(
+        "Invalid request: `errors` locates the bad fields (at most 20; `errors_omitted` counts "
+        "the rest)."
+    ),
     500: _error("Unexpected error; the worker keeps serving."),
-    503: _error("Warming up or overloaded: retry after the Retry-After header's seconds."),
+    503: _error(
+        "Warming up, overloaded, or too many request bytes being read: retry after the "
+        "Retry-After header's seconds."
+    ),
 }
 
 
