@@ -59,7 +59,8 @@ def hostile() -> dict[str, tuple[bytes, str]]:
         {"id": f"a{i}", "length": 4.0, "width": 2.0, "states": [[float("nan")] * 6] * 16}
         for i in range(1024)
     ]
-    points = b'{"ego":{"length":4.5,"width":1.9,"states":[[0,0,0,0,0,0]]},"map":{"route":[{"id":"r","centerline":['
+    points = b'{"ego":{"length":4.5,"width":1.9,"states":[[0,0,0,0,0,0]]},'
+    points += b'"map":{"route":[{"id":"r","centerline":['
     points += b"[0,0]," * 1_300_000 + b"[0,1]]}]}}"
     return {
         "empty-agents-json": (b'{"agents":[' + b"{}," * (n - 1) + b"{}]}", "json"),
@@ -83,8 +84,14 @@ def run_hostile(name: str, raw: bytes, enc: str) -> dict[str, Any]:
     ms = (time.perf_counter() - t) * 1e3
     peak = tracemalloc.get_traced_memory()[1] / 1e6
     tracemalloc.stop()
-    return {"body": name, "bytes": len(raw), "outcome": outcome, "issues": issues, "ms": ms,
-            "peak_mb": peak}  # fmt: skip
+    return {
+        "body": name,
+        "bytes": len(raw),
+        "outcome": outcome,
+        "issues": issues,
+        "ms": ms,
+        "peak_mb": peak,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,21 +117,39 @@ def main(argv: list[str] | None = None) -> int:
                 old.append(time_calls(lambda: old_decode(raw, enc), args.number))  # noqa: B023
                 new.append(time_calls(lambda: decode_request(raw, enc), args.number))  # noqa: B023
             o, n = statistics.median(old), statistics.median(new)
-            rows.append({"scene": scene, "enc": enc, "bytes": len(raw), "old_us": o,
-                         "new_us": n, "speedup": o / n})  # fmt: skip
+            rows.append(
+                {
+                    "scene": scene,
+                    "enc": enc,
+                    "bytes": len(raw),
+                    "old_us": o,
+                    "new_us": n,
+                    "speedup": o / n,
+                }
+            )
     print(f"{'scene':9} {'enc':8} {'bytes':>8} {'old us':>9} {'new us':>9} {'old/new':>8}")
     for r in rows:
-        print(f"{r['scene']:9} {r['enc']:8} {r['bytes']:8d} {r['old_us']:9.1f} {r['new_us']:9.1f}"
-              f" {r['speedup']:8.2f}")  # fmt: skip
+        print(
+            f"{r['scene']:9} {r['enc']:8} {r['bytes']:8d} {r['old_us']:9.1f} {r['new_us']:9.1f}"
+            f" {r['speedup']:8.2f}"
+        )
     bad = [run_hostile(k, *v) for k, v in hostile().items()]
-    print(f"\n{'hostile body':26} {'bytes':>9} {'answer':>7} {'issues':>7} {'ms':>8} {'peak MB':>8}")
+    print(
+        f"\n{'hostile body':26} {'bytes':>9} {'answer':>7} {'issues':>7} {'ms':>8} {'peak MB':>8}"
+    )
     for r in bad:
-        print(f"{r['body']:26} {r['bytes']:9d} {r['outcome']:>7} {r['issues']:7d} {r['ms']:8.1f}"
-              f" {r['peak_mb']:8.1f}")  # fmt: skip
+        print(
+            f"{r['body']:26} {r['bytes']:9d} {r['outcome']:>7} {r['issues']:7d} {r['ms']:8.1f}"
+            f" {r['peak_mb']:8.1f}"
+        )
     out = ROOT / "bench" / "results" / "decode.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    machine = {"python": platform.python_version(), "machine": platform.machine(),
-               "processor": platform.processor(), "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}  # fmt: skip
+    machine = {
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "processor": platform.processor(),
+        "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
     out.write_text(json.dumps({"machine": machine, "valid": rows, "hostile": bad}, indent=1))
     print(f"\nwrote {out.relative_to(ROOT)}")
     return 0

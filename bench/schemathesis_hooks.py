@@ -1,15 +1,17 @@
-"""Schemathesis hooks for ``bench/schemathesis_run.py`` (``SCHEMATHESIS_HOOKS=bench.schemathesis_hooks``).
+"""Schemathesis hooks of ``bench/schemathesis_run.py`` (set as SCHEMATHESIS_HOOKS).
 
 - msgpack bodies are sent as msgpack and msgpack answers read as msgpack, so that both encodings
   are generated and every answer is checked against its schema;
 - generated plan bodies get the rules JSON Schema cannot state (and the OpenAPI descriptions
   name): ``t`` strictly increasing with the last ego row at ``t == 0`` and agents at ``t <= 0``,
-  unique agent ids, route lines within the 5 km length limit and of 2 distinct points. Everything the schema states is
-  left as generated, and bodies that are not plan-shaped (the negative phase) are left alone.
+  unique agent ids, route lines within the 5 km length limit and of 2 distinct points.
+  Everything the schema states is left as generated, and bodies that are not plan-shaped (the
+  negative phase) are left alone.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -60,7 +62,7 @@ def _shrink_route(line: dict[str, Any]) -> None:
     if len(pts) >= 2 and all(p == pts[0] for p in pts):  # a line of one point: give it length
         pts[-1] = [pts[-1][0] + 1.0, pts[-1][1]]
     try:
-        length = sum(math.dist(a, b) for a, b in zip(pts, pts[1:], strict=False))
+        length = sum(math.dist(a, b) for a, b in itertools.pairwise(pts))
     except TypeError:
         return
     if length > POLYLINE_LENGTH_LIMIT_M:

@@ -25,7 +25,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -80,12 +79,28 @@ def main(argv: list[str] | None = None) -> int:
                     break
                 report = Path(tmp) / f"run-{seed}.ndjson"
                 cmd = [
-                    str(Path(sys.executable).with_name("st")), "run", f"{svc.url}/openapi.json",
-                    "--include-path", "/v1/plan", "--checks", CHECKS,
-                    "--max-examples", str(args.examples), "--seed", str(seed),
-                    "--workers", "2", "--report", "ndjson", "--report-ndjson-path", str(report),
-                    "--suppress-health-check", "all", "--request-timeout", "30",
-                ]  # fmt: skip
+                    str(Path(sys.executable).with_name("st")),
+                    "run",
+                    f"{svc.url}/openapi.json",
+                    "--include-path",
+                    "/v1/plan",
+                    "--checks",
+                    CHECKS,
+                    "--max-examples",
+                    str(args.examples),
+                    "--seed",
+                    str(seed),
+                    "--workers",
+                    "2",
+                    "--report",
+                    "ndjson",
+                    "--report-ndjson-path",
+                    str(report),
+                    "--suppress-health-check",
+                    "all",
+                    "--request-timeout",
+                    "30",
+                ]
                 t = time.time()
                 proc = subprocess.run(
                     cmd,
@@ -96,18 +111,30 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 before = tally["cases"]["total"]
                 count_events(report, tally)
-                runs.append({"seed": seed, "rc": proc.returncode, "s": round(time.time() - t, 1),
-                             "cases": tally["cases"]["total"] - before})  # fmt: skip
-                print(f"run {seed}: rc {proc.returncode}, {runs[-1]['cases']} cases in "
-                      f"{runs[-1]['s']} s (total {tally['cases']['total']})", flush=True)  # fmt: skip
+                runs.append(
+                    {
+                        "seed": seed,
+                        "rc": proc.returncode,
+                        "s": round(time.time() - t, 1),
+                        "cases": tally["cases"]["total"] - before,
+                    }
+                )
+                print(
+                    f"run {seed}: rc {proc.returncode}, {runs[-1]['cases']} cases in "
+                    f"{runs[-1]['s']} s (total {tally['cases']['total']})",
+                    flush=True,
+                )
                 if proc.returncode != 0:
                     print(proc.stdout[-6000:], proc.stderr[-3000:])
             log_500 = svc.log_text().count("Traceback")
     out = {
         "command": "python bench/schemathesis_run.py " + " ".join(argv or sys.argv[1:]),
         "checks": CHECKS,
-        "machine": {"python": platform.python_version(), "node": platform.node(),
-                    "cpus": os.cpu_count()},  # fmt: skip
+        "machine": {
+            "python": platform.python_version(),
+            "node": platform.node(),
+            "cpus": os.cpu_count(),
+        },
         "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(t0)),
         "wall_s": round(time.time() - t0, 1),
         "runs": runs,
@@ -120,8 +147,17 @@ def main(argv: list[str] | None = None) -> int:
         "failures": dict(tally["failures"]),
         "server_tracebacks": log_500,
     }
-    keys = ("cases", "media_types", "phases", "statuses_positive", "statuses_negative",
-            "checks_run", "failures", "server_tracebacks", "wall_s")  # fmt: skip
+    keys = (
+        "cases",
+        "media_types",
+        "phases",
+        "statuses_positive",
+        "statuses_negative",
+        "checks_run",
+        "failures",
+        "server_tracebacks",
+        "wall_s",
+    )
     print(json.dumps({k: out[k] for k in keys}, indent=1))
     path = ROOT / "bench" / "results" / "schemathesis.json"
     path.parent.mkdir(parents=True, exist_ok=True)

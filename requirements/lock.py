@@ -30,10 +30,22 @@ def resolve(extras: str = "dev") -> list[tuple[str, str]]:
     with tempfile.TemporaryDirectory() as tmp:
         report = Path(tmp) / "report.json"
         subprocess.run(
-            [sys.executable, "-m", "pip", "install", "--dry-run", "--ignore-installed",
-             "--quiet", "--disable-pip-version-check", "--report", str(report), f".[{extras}]"],
-            cwd=ROOT, check=True,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "pip",
+                "install",
+                "--dry-run",
+                "--ignore-installed",
+                "--quiet",
+                "--disable-pip-version-check",
+                "--report",
+                str(report),
+                f".[{extras}]",
+            ],
+            cwd=ROOT,
+            check=True,
+        )
         items = json.loads(report.read_text())["install"]
     pins = {(i["metadata"]["name"].lower(), i["metadata"]["version"]) for i in items}
     return sorted(p for p in pins if p[0] != "riskmap")

@@ -313,7 +313,7 @@ class SampleSet(BaseModel):
         description="Index into map.route of each sample's reference line."
     )
     # only with return == "full":
-    points: list[list[Point]] | None = Field(
+    points: list[list[tuple[float, float]]] | None = Field(
         default=None, description="full only: (count, 30, 2) positions in the output frame."
     )
     point_risk: list[list[float]] | None = Field(
