@@ -34,7 +34,6 @@ import itertools
 import re
 import types
 import typing
-from collections.abc import Callable, Iterator
 from enum import Enum
 from typing import Annotated, Any, Literal, Union
 
@@ -420,20 +419,11 @@ def decode_request(raw: bytes, encoding: str) -> Any:
     return _error_pass(raw, encoding)
 
 
-def iter_struct_types() -> Iterator[tuple[str, Callable[..., Any]]]:
-    """(name, struct class) of the strict pass, for tests and introspection."""
-    b = _Builder(strict=True)
-    b.struct(PlanRequest)
-    for model, cls in b.structs.items():
-        yield model.__name__, cls
-
-
 __all__ = [
     "SHAPE_ROW_MAX",
     "ShapeRequest",
     "StrictRequest",
     "decode_request",
-    "iter_struct_types",
     "shape_type",
     "strict_type",
 ]
