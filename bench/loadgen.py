@@ -198,8 +198,9 @@ async def open_loop(
             now = time.perf_counter() - t0
             if next_t > now:
                 await asyncio.sleep(next_t - now)
-            else:
+            else:  # behind the schedule: still let the requests in flight run
                 out.lag_s = max(out.lag_s, now - next_t)
+                await asyncio.sleep(0)
             task = asyncio.create_task(one(client, rng.choices(pool, weights)[0]))
             tasks.add(task)
             task.add_done_callback(tasks.discard)

@@ -9,8 +9,9 @@ concurrency limit, never shed), then sends Poisson arrivals at ``--load`` (0.7) 
 ``--minutes`` (open loop, ``bench/loadgen.py``: 70 % valid scenes (arterial, light, the
 example), 20 % invalid (NaN, bad enums, 1025 agents, truncated JSON, 40 000 empty agents), 10 %
 maximal (2500 samples with ``full`` output, 128 agents or 128 polylines)), sampling the worker's
-RSS every 2 s. Verdicts: no 5xx answer, no timeout, and every RSS sample after the first minute
-within 10 % of the RSS at one minute. Prints a table, writes ``bench/results/soak.json``.
+RSS every 2 s. Verdicts: no 5xx answer (503 included), no timeout, and the RSS level of every
+minute (its median sample) within 10 % of the first minute's; the peaks (maximal requests in
+flight) are reported beside it. Prints a table, writes ``bench/results/soak.json``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -55,14 +58,21 @@ def main(argv: list[str] | None = None) -> int:
         res = asyncio.run(open_loop(svc.url, pool, rate, args.minutes * 60.0, pid))
         tracebacks = svc.log_text().count("Traceback")
     s = summarize(res.records, res.wall_s)
-    ref = [mb for t, mb in res.rss if 55.0 <= t <= 65.0] or [res.rss[0][1]]
-    rss_1min = sum(ref) / len(ref)
+    # the RSS level of each minute is its median sample (maximal requests in flight make
+    # peaks of a few seconds); the first minute's level is the reference
+    minutes = int(res.wall_s // 60.0)
+    levels = [
+        float(np.median([mb for t, mb in res.rss if m * 60.0 <= t < (m + 1) * 60.0] or [np.nan]))
+        for m in range(max(minutes, 1))
+    ]
+    rss_1min = levels[0]
     later = [mb for t, mb in res.rss if t > 60.0]
-    dev = max((abs(mb - rss_1min) / rss_1min for mb in later), default=0.0)
+    dev = max((abs(lv - rss_1min) / rss_1min for lv in levels[1:]), default=0.0)
+    peak_dev = max((abs(mb - rss_1min) / rss_1min for mb in later), default=0.0)
     verdicts = {
         "no 5xx": s["errors_5xx_other_than_503"] == 0 and s["statuses"].get("503", 0) == 0,
         "no timeouts": s["timeouts_or_transport_errors"] == 0,
-        "RSS within 10 % of its level at 1 min": dev <= 0.10,
+        "RSS level (median of each minute) within 10 % of the first minute's": dev <= 0.10,
     }
     out = {
         "command": "python bench/soak.py " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -74,11 +84,13 @@ def main(argv: list[str] | None = None) -> int:
         "minutes": args.minutes,
         "sender_max_lag_s": round(res.lag_s, 3),
         "summary": s,
-        "rss_mb_at_1min": round(rss_1min, 1),
+        "rss_mb_level_first_minute": round(rss_1min, 1),
+        "rss_mb_level_per_minute": [round(lv, 1) for lv in levels],
+        "rss_peak_deviation": round(peak_dev, 4),
         "rss_mb_min_max_after_1min": [round(min(later), 1), round(max(later), 1)]
         if later
         else None,
-        "rss_max_deviation": round(dev, 4),
+        "rss_level_max_deviation": round(dev, 4),
         "rss_samples": [(round(t, 1), round(mb, 1)) for t, mb in res.rss],
         "server_tracebacks": tracebacks,
         "verdicts": verdicts,
@@ -93,8 +105,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     print(
         f"\nrequests {s['requests']} at {s['rate_sent']} req/s; plans p50 {s['ok_p50_ms']} ms, "
-        f"p99 {s['ok_p99_ms']} ms; RSS at 1 min {rss_1min:.0f} MB, after: "
-        f"{out['rss_mb_min_max_after_1min']} MB (max deviation {dev:.1%}); "
+        f"p99 {s['ok_p99_ms']} ms; 503 {s['statuses'].get('503', 0)}; RSS level per minute "
+        f"{out['rss_mb_level_per_minute']} MB (max deviation {dev:.1%}), samples after 1 min "
+        f"{out['rss_mb_min_max_after_1min']} MB (peak deviation {peak_dev:.1%}); "
         f"server tracebacks {tracebacks}"
     )
     for k, v in verdicts.items():

@@ -71,7 +71,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     _configure_logging()
     metrics = ServiceMetrics()
     runtime = PlanningRuntime(settings)
-    limiter = ConcurrencyLimiter(settings.concurrency_limit, metrics)
+    limiter = ConcurrencyLimiter(settings.concurrency_limit, metrics, settings.budget_ms)
     metrics.bind(lambda: runtime.ready, lambda: runtime.estimator.plan_ms_per_unit)
 
     @asynccontextmanager

@@ -6,6 +6,7 @@ Each app owns its registry (so that several apps can live in one process, as in 
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
@@ -66,8 +67,22 @@ class ServiceMetrics:
             ["code", "encoding"],
             registry=r,
         )
+        self.answer_seconds = Histogram(
+            "riskmap_plan_answer_seconds",
+            "Time from a plan request reaching the app to its answer starting, by status code "
+            "(sheds and errors included), seconds.",
+            ["code"],
+            buckets=STAGE_BUCKETS,
+            registry=r,
+        )
         self.in_flight = Gauge(
             "riskmap_plan_in_flight", "Plans being processed by this worker.", registry=r
+        )
+        self.concurrency_allowed = Gauge(
+            "riskmap_plan_concurrency_allowed",
+            "Plans this worker admits in flight now (adapted to the budget, at most "
+            "concurrency_limit).",
+            registry=r,
         )
         self.over_budget = Counter(
             "riskmap_plan_over_budget",
@@ -136,11 +151,13 @@ class PlanMetricsMiddleware:
         content_type = next((v for k, v in scope["headers"] if k == b"content-type"), None)
         encoding = _encoding_label(content_type)
         code = 500
+        t0 = time.perf_counter()
 
         async def send_wrapper(message: Message) -> None:
             nonlocal code
             if message["type"] == "http.response.start":
                 code = int(message["status"])
+                self.metrics.answer_seconds.labels(str(code)).observe(time.perf_counter() - t0)
             await send(message)
 
         try:

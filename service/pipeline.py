@@ -1,11 +1,11 @@
 """The HTTP side of one plan request: negotiation, body limits, load shedding, the thread hop.
 
 Order of the checks (cheap first): 415 unsupported Content-Type -> 413 by Content-Length ->
-503 warming up -> the body, read within ``body_timeout_s`` (408) and
-``max_body_bytes`` (413 while streaming), the worker's bodies in reading within
-``max_buffered_bytes`` (503) -> 503 overloaded (a plan slot is taken only once the whole body
-has arrived, so that slow clients never hold one) -> (in a worker thread) 400 malformed ->
-422 invalid -> plan.
+503 warming up, or overloaded already (every slot taken: shed before a byte of the body is
+read) -> the body, read within ``body_timeout_s`` (408) and ``max_body_bytes`` (413 while
+streaming), the worker's bodies in reading within ``max_buffered_bytes`` (503) -> 503
+overloaded (a plan slot is taken only once the whole body has arrived, so that slow clients
+never hold one) -> (in a worker thread) 400 malformed -> 422 invalid -> plan.
 """
 
 from __future__ import annotations
@@ -35,21 +35,60 @@ SERVER_TIMING_ORDER: tuple[str, ...] = (
 )
 
 
+GROW_BELOW = 0.7  # a plan within this fraction of the budget lets one more in flight
+
+
 class ConcurrencyLimiter:
     """A non-blocking per-worker limit on plans in flight: a request over it is shed at once.
 
-    Used from the event loop only (one per worker), so a plain counter suffices.
+    The limit adapts between 1 and ``limit`` (the setting) so that the plans admitted keep the
+    real-time budget: plans in one worker share its GIL, so each one admitted beyond what the
+    core can finish in time stretches every other. After each plan, one whose ``total`` passed
+    ``budget_ms`` (the service's budget, never a request's own ``deadline_ms``, so that a client
+    cannot shrink it) lowers the allowed count by a quarter, one that finished with room to
+    spare (within ``GROW_BELOW`` of the budget) raises it by ``1 / allowed`` (about one more
+    slot per ``allowed`` such plans): additive increase, multiplicative decrease. Plans between
+    the two leave it as it is (the deadline estimate sizes plans to fill 90 % of the budget, so
+    a worker busy with such plans stays where it is). Used from the event loop only (one per
+    worker), so plain numbers suffice.
     """
 
-    def __init__(self, limit: int, metrics: ServiceMetrics | None = None) -> None:
+    def __init__(
+        self,
+        limit: int,
+        metrics: ServiceMetrics | None = None,
+        budget_ms: float | None = None,
+    ) -> None:
         self.limit = limit
+        self.budget_ms = budget_ms
+        self.allowed = float(limit)
         self.in_flight = 0
         self._metrics = metrics
+        self._publish()
+
+    @property
+    def current(self) -> int:
+        """Plans allowed in flight now (at least 1)."""
+        return max(1, int(self.allowed))
+
+    def record(self, total_ms: float) -> None:
+        """Adapt the allowed count to one answered plan's total time."""
+        if self.budget_ms is None:
+            return
+        if total_ms > self.budget_ms:
+            self.allowed = max(1.0, self.allowed * 0.75)
+        elif total_ms <= GROW_BELOW * self.budget_ms:
+            self.allowed = min(float(self.limit), self.allowed + 1.0 / max(self.allowed, 1.0))
+        self._publish()
+
+    def _publish(self) -> None:
+        if self._metrics is not None:
+            self._metrics.concurrency_allowed.set(self.current)
 
     @contextmanager
     def slot(self) -> Iterator[bool]:
         """Yields True with a slot held, False (holding nothing) where none is free."""
-        if self.in_flight >= self.limit:
+        if self.in_flight >= self.current:
             yield False
             return
         self.in_flight += 1
@@ -61,6 +100,10 @@ class ConcurrencyLimiter:
             self.in_flight -= 1
             if self._metrics is not None:
                 self._metrics.in_flight.dec()
+
+
+def _overloaded(limiter: ConcurrencyLimiter) -> str:
+    return f"overloaded: {limiter.in_flight} plans already in flight on this worker"
 
 
 def check_content_length(request: Request, limit: int) -> None:
@@ -146,6 +189,9 @@ async def handle_plan(
     retry = {"Retry-After": str(settings.retry_after_s)}
     if not runtime.ready:
         raise ServiceError(503, "the service is warming up", headers=retry)
+    if limiter.in_flight >= limiter.current:  # full already: shed without reading the body
+        metrics.shed.inc()
+        raise ServiceError(503, _overloaded(limiter), headers=retry)
     raw = await read_body(
         request,
         settings.max_body_bytes,
@@ -156,11 +202,7 @@ async def handle_plan(
     with limiter.slot() as acquired:
         if not acquired:
             metrics.shed.inc()
-            raise ServiceError(
-                503,
-                f"overloaded: {limiter.limit} plans already in flight on this worker",
-                headers=retry,
-            )
+            raise ServiceError(503, _overloaded(limiter), headers=retry)
         try:
             outcome = await anyio.to_thread.run_sync(
                 runtime.process, raw, req_neg, resp_neg, t_start
@@ -172,6 +214,7 @@ async def handle_plan(
             raise ServiceError(
                 500, "internal error while planning; the request was dropped"
             ) from None
+    limiter.record(outcome.timing_ms["total"])
     metrics.observe_stages(outcome.timing_ms)
     metrics.status.labels(outcome.status).inc()
     for reason in outcome.degraded:

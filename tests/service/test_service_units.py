@@ -372,3 +372,26 @@ def test_unexpected_error_is_500_and_the_worker_keeps_serving(
         'riskmap_plan_requests_total{code="500",encoding="msgpack"} 1.0'
         in app_client.get("/metrics").text
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# The adaptive concurrency limit
+# ---------------------------------------------------------------------------------------------
+def test_concurrency_limit_adapts_to_the_budget() -> None:
+    from service.pipeline import ConcurrencyLimiter
+
+    lim = ConcurrencyLimiter(4, budget_ms=100.0)
+    assert lim.current == 4
+    for _ in range(3):  # over budget: a quarter fewer each time, never below 1
+        lim.record(180.0)
+    assert lim.current == 1 and lim.allowed == pytest.approx(4 * 0.75**3)
+    with lim.slot() as first, lim.slot() as second:
+        assert first and not second  # one in flight: the next is shed
+    for _ in range(200):  # plans in time: back up to the setting, not beyond
+        lim.record(40.0)
+    assert lim.current == 4 and lim.allowed == 4.0
+    held = [lim.slot() for _ in range(5)]
+    assert [h.__enter__() for h in held] == [True, True, True, True, False]
+    unbounded = ConcurrencyLimiter(2)  # no budget: a fixed limit
+    unbounded.record(1e9)
+    assert unbounded.current == 2
