@@ -1,47 +1,49 @@
 """Retries against a real service that sheds load (``RISKMAP_CONCURRENCY_LIMIT=1``).
 
-The service takes a plan's concurrency slot before it reads the body, so a request whose body
-is held back keeps the only slot for as long as the test likes: every other plan is then shed
-with 503 + ``Retry-After: 1``, deterministically.
+The service takes a plan's concurrency slot once the whole body has arrived (issue 20: a slow
+client holds no slot), so the slot is held by a plan that takes seconds (2500 samples among 128
+agents, under the test servers' 10 s budget): while it runs, every other plan is shed with
+503 + ``Retry-After: 1``, deterministically.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import httpx
+import numpy as np
 import orjson
 import pytest
+import service_helpers as helpers
 
 from clients import PlanClient, RetryEvent, ServiceUnavailableError
 from clients.load import LoadConfig, run_load
+from riskmap.synthetic import random_traffic, straight_road
+
+
+def slow_request() -> dict[str, Any]:
+    """A valid request that plans for seconds: 2500 samples among 128 agents."""
+    agents = random_traffic(np.random.default_rng(5), 128)
+    return helpers.plain(straight_road(lanes=4, ego_lane=1, agents=agents, num_samples=2500))
 
 
 class SlotHolder:
-    """A plan request whose body is sent in two halves, the second only on :meth:`release`."""
+    """A slow plan request in a thread; entered once it holds the service's only slot."""
 
-    def __init__(self, url: str, doc: dict[str, Any]) -> None:
+    def __init__(self, url: str, doc: dict[str, Any] | None = None) -> None:
         self.url = url
-        self.body = orjson.dumps(doc)
-        self.released = threading.Event()
+        self.body = orjson.dumps(slow_request())
         self.status: int | None = None
         self.thread = threading.Thread(target=self._post, daemon=True)
-
-    def _chunks(self) -> Iterator[bytes]:
-        half = len(self.body) // 2
-        yield self.body[:half]
-        self.released.wait(60.0)
-        yield self.body[half:]
 
     def _post(self) -> None:
         r = httpx.post(
             f"{self.url}/v1/plan",
-            content=self._chunks(),
+            content=self.body,
             headers={"content-type": "application/json"},
-            timeout=60.0,
+            timeout=120.0,
         )
         self.status = r.status_code
 
@@ -55,11 +57,10 @@ class SlotHolder:
         raise RuntimeError("the held request never took the slot")
 
     def release(self, *_: object) -> None:
-        self.released.set()
+        """Nothing to release: the slow plan frees the slot when it is done."""
 
     def __exit__(self, *exc: object) -> None:
-        self.release()
-        self.thread.join(60.0)
+        self.thread.join(120.0)
 
 
 def test_shed_request_is_retried_until_served(
@@ -70,17 +71,20 @@ def test_shed_request_is_retried_until_served(
 
         def on_retry(ev: RetryEvent) -> None:
             events.append(ev)
-            holder.release()  # the slot frees up while the client backs off
+            holder.release()  # the slot frees up once the slow plan is done
 
         with PlanClient(
-            overload_server.url, retries=20, retry_after_cap=0.2, on_retry=on_retry
+            overload_server.url, retries=300, retry_after_cap=0.2, on_retry=on_retry
         ) as client:
             res = client.plan(request_doc)
     assert res.status == "ok" and res.trajectory.shape == (30, 6)
     assert res.attempts > 1 and res.attempts == len(events) + 1
     first = events[0]
     assert first.status == 503 and first.reason == "503" and first.retry_after == 1.0
-    assert all(0.2 <= e.delay_s <= 0.2 + 0.05 for e in events if e.status == 503)
+    # the capped Retry-After (0.2 s) plus jitter; later waits may grow with the exponential
+    # back-off, since the slow plan holds the slot for seconds
+    assert 0.2 <= first.delay_s <= 0.2 + 0.05
+    assert all(e.delay_s >= 0.2 for e in events if e.status == 503)
     assert res.elapsed_ms >= res.latency_ms
     assert holder.status == 200  # the held request itself was planned
 
