@@ -4,14 +4,15 @@
     .venv/bin/python bench/soak.py --minutes 1   # a short run
 
 Starts ``python -m service`` (one worker, default settings and model) on a loopback port,
-measures capacity (requests per second of the mix, 4 clients in a closed loop for 30 s: the
-concurrency limit, never shed), then sends Poisson arrivals at ``--load`` (0.7) of it for
-``--minutes`` (open loop, ``bench/loadgen.py``: 70 % valid scenes (arterial, light, the
-example), 20 % invalid (NaN, bad enums, 1025 agents, truncated JSON, 40 000 empty agents), 10 %
-maximal (2500 samples with ``full`` output, 128 agents or 128 polylines)), sampling the worker's
-RSS every 2 s. Verdicts: no 5xx answer (503 included), no timeout, and the RSS level of every
-minute (its median sample) within 10 % of the first minute's; the peaks (maximal requests in
-flight) are reported beside it. Prints a table, writes ``bench/results/soak.json``.
+measures capacity (requests per second of the mix answered other than 503, 4 clients in a
+closed loop for 30 s: the concurrency limit's ceiling), then sends Poisson arrivals at
+``--load`` (0.7) of it for ``--minutes`` (open loop, ``bench/loadgen.py``): 70 % valid scenes
+(arterial, light, the example), 20 % invalid (NaN, bad enums, 1025 agents, truncated JSON,
+40 000 empty agents), 10 % maximal (2500 samples with ``full`` output, 128 agents or 128
+polylines), sampling the worker's RSS every 2 s. Verdicts: no 5xx answer (503 included), no
+timeout, and the RSS level of every minute (its median sample) within 10 % of the first
+minute's; the peaks (maximal requests in flight) are reported beside it. Prints a table,
+writes ``bench/results/soak.json``.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         pid = svc.proc.pid
         print(f"capacity: 4 clients, closed loop, {args.capacity_s:g} s ...", flush=True)
         cap = asyncio.run(closed_loop(svc.url, pool, 4, args.capacity_s))
-        cap_rate = len(cap) / args.capacity_s
+        cap_rate = sum(1 for r in cap if r.status != 503) / args.capacity_s  # answered, not shed
         cap_sum = summarize(cap, args.capacity_s)
         rate = args.load * cap_rate
         print(
