@@ -395,3 +395,25 @@ def test_concurrency_limit_adapts_to_the_budget() -> None:
     unbounded = ConcurrencyLimiter(2)  # no budget: a fixed limit
     unbounded.record(1e9)
     assert unbounded.current == 2
+
+
+@pytest.mark.parametrize(
+    ("doc", "limit"),
+    [
+        ([0] * 2001, "max_array_len"),
+        ({f"k{i}": i for i in range(17)}, "max_map_len"),
+        ("x" * 1025, "max_str_len"),
+        (b"\x00", "max_bin_len"),
+    ],
+)
+def test_generic_msgpack_decoder_has_the_contracts_limits(doc: Any, limit: str) -> None:
+    raw = msgpack.packb(doc, use_bin_type=True)
+    with pytest.raises(codecs.MalformedBodyError, match=limit):
+        codecs.decode(raw, codecs.Encoding.msgpack, 1 << 20)
+    assert codecs.DECODE_LIMITS[limit] >= 0
+
+
+def test_orjson_limits_nesting() -> None:
+    deep = b"[" * 100_000 + b"]" * 100_000
+    with pytest.raises(codecs.MalformedBodyError, match="malformed JSON"):
+        codecs.decode(deep, codecs.Encoding.json, 1 << 20)
