@@ -41,10 +41,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--load", type=float, default=0.7, help="fraction of the measured capacity")
     ap.add_argument("--capacity-s", type=float, default=30.0)
+    ap.add_argument(
+        "--env", action="append", default=[], help="KEY=VALUE for the service (repeatable)"
+    )
     args = ap.parse_args(argv)
+    env = dict(kv.split("=", 1) for kv in args.env)
     pool = request_pool()
     tmp = tempfile.TemporaryDirectory(prefix="soak-")
-    with tmp, LocalService.start({}, log=Path(tmp.name) / "service.log") as svc:
+    with tmp, LocalService.start(env, log=Path(tmp.name) / "service.log") as svc:
         svc.wait_ready(90.0)
         pid = svc.proc.pid
         print(f"capacity: 4 clients, closed loop, {args.capacity_s:g} s ...", flush=True)
@@ -83,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         "capacity_run": cap_sum,
         "rate_req_per_s": round(rate, 2),
         "minutes": args.minutes,
+        "service_env": env,
         "sender_max_lag_s": round(res.lag_s, 3),
         "summary": s,
         "rss_mb_level_first_minute": round(rss_1min, 1),
