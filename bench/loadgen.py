@@ -112,6 +112,32 @@ class Record:
     error: str = ""
 
 
+def _record(body: Body, t0: float, t: float, r: httpx.Response) -> Record:
+    """The record of one answer ``r`` to ``body``, sent at ``t`` (perf_counter) of a run that
+    started at ``t0``."""
+    return Record(
+        body.kind,
+        body.name,
+        body.enc,
+        t - t0,
+        r.status_code,
+        (time.perf_counter() - t) * 1e3,
+        "retry-after" in r.headers,
+        _server_total(r),
+    )
+
+
+def write_report(name: str, out: dict[str, Any], verdicts: dict[str, bool]) -> int:
+    """Print the verdicts, write ``bench/results/NAME.json``; 0 where every verdict passed."""
+    for k, v in verdicts.items():
+        print(f"{'PASS' if v else 'MISS'}  {k}")
+    path = ROOT / "bench" / "results" / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({**out, "verdicts": verdicts}, indent=1))
+    print(f"wrote {path.relative_to(ROOT)}")
+    return 0 if all(verdicts.values()) else 1
+
+
 def _server_total(r: httpx.Response) -> float | None:
     for part in r.headers.get("server-timing", "").split(","):
         name, _, dur = part.strip().partition(";dur=")
@@ -159,16 +185,7 @@ async def open_loop(
         t = time.perf_counter()
         try:
             r = await client.post("/v1/plan", content=body.content, headers=body.headers)
-            rec = Record(
-                body.kind,
-                body.name,
-                body.enc,
-                t - t0,
-                r.status_code,
-                (time.perf_counter() - t) * 1e3,
-                "retry-after" in r.headers,
-                _server_total(r),
-            )
+            rec = _record(body, t0, t, r)
         except httpx.HTTPError as exc:
             rec = Record(
                 body.kind,
@@ -235,18 +252,7 @@ async def closed_loop(
                 body = rng.choices(pool, weights)[0]
                 t = time.perf_counter()
                 r = await client.post("/v1/plan", content=body.content, headers=body.headers)
-                recs.append(
-                    Record(
-                        body.kind,
-                        body.name,
-                        body.enc,
-                        t - t0,
-                        r.status_code,
-                        (time.perf_counter() - t) * 1e3,
-                        "retry-after" in r.headers,
-                        _server_total(r),
-                    )
-                )
+                recs.append(_record(body, t0, t, r))
                 if r.status_code == 503:
                     await asyncio.sleep(0.02)
 

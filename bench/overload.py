@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import statistics
 import sys
 import tempfile
@@ -35,7 +34,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from loadgen import Body, bench_service, closed_loop, open_loop, request_pool, summarize  # noqa: E402
+from loadgen import (  # noqa: E402
+    Body,
+    bench_service,
+    closed_loop,
+    open_loop,
+    request_pool,
+    summarize,
+    write_report,
+)
 
 from clients.local_service import LocalService  # noqa: E402
 
@@ -161,13 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{s['timeouts_or_transport_errors']}; baseline p50 {before['p50_ms']} -> "
         f"{after['p50_ms']} ms"
     )
-    for k, v in verdicts.items():
-        print(f"{'PASS' if v else 'MISS'}  {k}")
-    path = ROOT / "bench" / "results" / "overload.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=1))
-    print(f"wrote {path.relative_to(ROOT)}")
-    return 0 if all(verdicts.values()) else 1
+    return write_report("overload", out, verdicts)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import sys
 import tempfile
 import time
@@ -31,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from loadgen import bench_service, closed_loop, open_loop, request_pool, summarize  # noqa: E402
+from loadgen import bench_service, closed_loop, open_loop, request_pool, summarize, write_report  # noqa: E402
 
 from clients.local_service import LocalService  # noqa: E402
 
@@ -116,13 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{out['rss_mb_min_max_after_1min']} MB (peak deviation {peak_dev:.1%}); "
         f"server tracebacks {tracebacks}"
     )
-    for k, v in verdicts.items():
-        print(f"{'PASS' if v else 'MISS'}  {k}")
-    path = ROOT / "bench" / "results" / "soak.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=1))
-    print(f"wrote {path.relative_to(ROOT)}")
-    return 0 if all(verdicts.values()) else 1
+    return write_report("soak", out, verdicts)
 
 
 if __name__ == "__main__":
