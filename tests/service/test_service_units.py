@@ -209,11 +209,25 @@ def write_model(folder: Path, fmt: str = "test-identity", corrupt: bool = False)
     return folder
 
 
-def test_no_manifest_means_handset(tmp_path: Path) -> None:
-    model = load_model(Settings(model_dir=tmp_path / "absent"))
+def test_missing_model_folder_or_manifest_fails_closed(tmp_path: Path) -> None:
+    """(Issue 20: this used to fall back to the hand-set model.) A missing folder, a folder
+    without a manifest and an unreadable manifest are start-up errors naming the way out; the
+    hand-set model comes only by name."""
+    with pytest.raises(ModelLoadError, match=r"does not exist.*RISKMAP_MODEL=handset"):
+        load_model(Settings(model_dir=tmp_path / "absent"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ModelLoadError, match=r"has no manifest\.json"):
+        load_model(Settings(model_dir=tmp_path / "empty"))
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "manifest.json").write_text("{not json")
+    with pytest.raises(ModelLoadError, match="cannot read the model manifest"):
+        load_model(Settings(model_dir=tmp_path / "bad"))
+    model = load_model(Settings(model="handset", model_dir=tmp_path / "absent"))
     assert isinstance(model, HandsetModel)
     assert model.describe()["kind"] == "handset"
+    assert "RISKMAP_MODEL=handset" in model.describe()["note"]
     assert Settings().model_dir == REPO_ROOT / "models" / "default"
+    assert Settings().model == "learned"
 
 
 def test_sha256_mismatch_is_refused(tmp_path: Path) -> None:
@@ -358,3 +372,48 @@ def test_unexpected_error_is_500_and_the_worker_keeps_serving(
         'riskmap_plan_requests_total{code="500",encoding="msgpack"} 1.0'
         in app_client.get("/metrics").text
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# The adaptive concurrency limit
+# ---------------------------------------------------------------------------------------------
+def test_concurrency_limit_adapts_to_the_budget() -> None:
+    from service.pipeline import ConcurrencyLimiter
+
+    lim = ConcurrencyLimiter(4, budget_ms=100.0)
+    assert lim.current == 4
+    for _ in range(3):  # over budget: a quarter fewer each time, never below 1
+        lim.record(180.0)
+    assert lim.current == 1 and lim.allowed == pytest.approx(4 * 0.75**3)
+    with lim.slot() as first, lim.slot() as second:
+        assert first and not second  # one in flight: the next is shed
+    for _ in range(200):  # plans in time: back up to the setting, not beyond
+        lim.record(40.0)
+    assert lim.current == 4 and lim.allowed == 4.0
+    held = [lim.slot() for _ in range(5)]
+    assert [h.__enter__() for h in held] == [True, True, True, True, False]
+    unbounded = ConcurrencyLimiter(2)  # no budget: a fixed limit
+    unbounded.record(1e9)
+    assert unbounded.current == 2
+
+
+@pytest.mark.parametrize(
+    ("doc", "limit"),
+    [
+        ([0] * 2001, "max_array_len"),
+        ({f"k{i}": i for i in range(17)}, "max_map_len"),
+        ("x" * 1025, "max_str_len"),
+        (b"\x00", "max_bin_len"),
+    ],
+)
+def test_generic_msgpack_decoder_has_the_contracts_limits(doc: Any, limit: str) -> None:
+    raw = msgpack.packb(doc, use_bin_type=True)
+    with pytest.raises(codecs.MalformedBodyError, match=limit):
+        codecs.decode(raw, codecs.Encoding.msgpack, 1 << 20)
+    assert codecs.DECODE_LIMITS[limit] >= 0
+
+
+def test_orjson_limits_nesting() -> None:
+    deep = b"[" * 100_000 + b"]" * 100_000
+    with pytest.raises(codecs.MalformedBodyError, match="malformed JSON"):
+        codecs.decode(deep, codecs.Encoding.json, 1 << 20)
