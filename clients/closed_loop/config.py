@@ -1,0 +1,206 @@
+"""Constants, the episode configuration and its metrics (``clients.closed_loop``)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+DEFAULT_URL = "http://127.0.0.1:8000"
+DRIVERS: tuple[str, ...] = ("service", "sumo", "blind")
+BLIND_SPEED = 8.0  # m/s: the "blind" driver's constant speed along the lane chain
+DT = 0.1  # s, the simulation step and the planning period
+HISTORY = 16  # frames of history in a request (1.5 s)
+BUFFER = 40  # frames kept per object (4 s): the path behind the front for the box rear
+HINT_FRAMES = 60  # future frames of the ego in the request's Scene: the route ahead
+HINT_MIN_SPEED = 10.0  # m/s: the hint points are spaced at least this fast (>= 60 m ahead)
+LANE_CROP_M = 120.0  # m beyond the radius: lanes kept for the route lines' successors
+DIVERGE_ROOM_M = 60.0  # m: a lane leaving the route is a reference line while its end is further
+TLS_MIN_M, TLS_MAX_M = 20.0, 150.0  # m: the ego's next traffic light is this far ahead
+AFTER_TLS_M = 60.0  # m: the ego's route goes on at least this far past that light
+GOAL_PAST_M = 25.0  # m: the goal lies this far past the first signalised stop line
+ON_ROUTE_M = 6.5  # m: farther from the lane chain counts as off the route (two lanes over)
+BOX_CHECK_M = 20.0  # m: objects whose front is this close to the ego's are box-checked
+SELECT_WINDOW_S = 30.0  # s after the warm-up within which an ego must be found
+FALLBACK_DECEL = 3.0  # m/s^2: braking without any plan
+EGO_SEED_TAG = 0x65676F  # "ego"
+PARK_SEED_TAG = 0x7061726B  # "park", as riskmap.sim.simulate draws the parked cars
+
+EPISODE_KEYS: tuple[str, ...] = (
+    "seed",
+    "driver",
+    "ego_id",
+    "ego_type",
+    "steps",
+    "steps_planned",
+    "ran_all_steps",
+    "ego_arrived",
+    "ego_lost",
+    "collision",
+    "collisions_sumo",
+    "collision_steps_box",
+    "first_collision_s",
+    "red_light_violations",
+    "yellow_crossings",
+    "stop_lines_crossed",
+    "progress_m",
+    "progress_before_collision_m",
+    "goal_m",
+    "route_completion",
+    "route_completed",
+    "off_route_steps",
+    "off_road_steps",
+    "mean_speed_mps",
+    "mean_abs_jerk",
+    "p95_abs_jerk",
+    "max_abs_jerk",
+    "latency_ms_p50",
+    "latency_ms_p99",
+    "server_ms_p50",
+    "request_build_ms_p50",
+    "plan_errors",
+    "move_errors",
+    "statuses",
+    "setup_s",
+    "wall_s",
+)
+"""Keys of every successful episode's metrics dict (see :class:`EpisodeResult`)."""
+
+
+class EpisodeSetupError(RuntimeError):
+    """An episode could not start (network, traffic, or no suitable ego): it is skipped."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration and results
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """One episode (seconds, metres).
+
+    Attributes:
+        seed: the network seed (also SUMO's, the traffic's and the ego draw's); a test-split seed
+            unless the caller knows better.
+        driver: ``"service"`` (plans from ``url``), ``"sumo"`` (SUMO's own driver) or
+            ``"blind"`` (a check of the checks: the ego follows its lane chain at a constant
+            8 m/s, blind to lights and traffic).
+        duration_s: controlled time; ``round(duration_s / 0.1)`` steps.
+        url, encoding, timeout_s, retries, api_key: the service and the client's settings.
+        samples: ``options.num_samples`` of every request.
+        warmup_s: SUMO traffic before the ego is chosen.
+        radius_m: agents, lanes, crosswalks, lights and obstacles within this of the ego go into
+            each request.
+        workdir: keep the SUMO files under ``workdir/seed-<seed>`` (a temporary folder if None).
+    """
+
+    seed: int
+    driver: str = "service"
+    duration_s: float = 20.0
+    url: str = DEFAULT_URL
+    encoding: str = "msgpack"
+    timeout_s: float = 10.0
+    retries: int = 2
+    api_key: str | None = None
+    samples: int = 100
+    warmup_s: float = 60.0
+    radius_m: float = 60.0
+    workdir: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.driver not in DRIVERS:
+            raise ValueError(f"driver must be one of {DRIVERS}, got {self.driver!r}")
+        if not 0.0 < self.duration_s <= 600.0:
+            raise ValueError(f"duration_s must be in (0, 600], got {self.duration_s}")
+        if self.warmup_s < 5.0:
+            raise ValueError(f"warmup_s must be >= 5 s, got {self.warmup_s}")
+
+
+@dataclass
+class EpisodeResult:
+    """The metrics of one episode (all in SUMO's network frame; m, s, m/s, m/s^3, ms).
+
+    Attributes:
+        seed, driver, ego_id, ego_type: the episode, who drove, the ego vehicle and its vType.
+        steps, steps_planned: 0.1 s steps run and asked for; ``ran_all_steps`` when equal.
+        ego_arrived: the ego reached the end of its route and SUMO removed it (the episode ended);
+            ``ego_lost``: it disappeared otherwise (e.g. SUMO could not place it).
+        collision: SUMO reported a collision of the ego, or the ego box overlapped another box.
+        collisions_sumo: distinct (collider, victim) pairs SUMO reported with the ego.
+        collision_steps_box: steps at which the ego box overlapped any other box.
+        first_collision_s: time of the first collision of either kind (None: none).
+        collision_partners: ids of what the ego touched (either check).
+        collision_events: ``[t, collider, victim, kind]`` of each pair SUMO reported (the
+            collider is the follower in a rear-end collision).
+        red_light_violations: stop lines the ego's front crossed while its movement had red.
+        yellow_crossings: the same on yellow (not a violation).
+        stop_lines_crossed: signalled stop lines crossed in all.
+        light_events: ``[t, lane id, state]`` of every crossing.
+        progress_m: distance along the route's lane chain made good (while within 6.5 m of it).
+        goal_m: distance from the start to the goal (25 m past the first signalised stop line).
+        route_completion: ``min(progress_m / goal_m, 1)``; ``route_completed`` when it is 1.
+        progress_before_collision_m: the same up to the first collision.
+        off_route_steps: steps with the ego more than 6.5 m from the lane chain;
+            ``off_road_steps``: steps where SUMO had the ego on no lane at all.
+        mean_speed_mps: mean executed speed.
+        mean_abs_jerk, p95_abs_jerk, max_abs_jerk: |second difference of the executed speed| /
+            0.1 s^2 (the longitudinal jerk actually driven).
+        latency_ms_p50, latency_ms_p99: client-side round trip of each plan (None for ``sumo``);
+            ``latencies_ms`` every one of them.
+        server_ms_p50: the service's own ``timing_ms.total``.
+        request_build_ms_p50: building each request from SUMO's state (client side).
+        plan_errors: plans that failed after the client's retries.
+        move_errors: ``moveToXY`` calls SUMO refused with keepRoute=3 (retried with 2).
+        statuses: counts of plan statuses (``ok``, ``degraded``, ``fallback``, ``error``);
+            ``fallback_reasons`` counts the fallbacks' warnings (numbers replaced by ``#``).
+        setup_s: network, traffic, warm-up and ego choice; ``wall_s`` the whole episode.
+    """
+
+    seed: int
+    driver: str
+    ego_id: str = ""
+    ego_type: str = ""
+    steps: int = 0
+    steps_planned: int = 0
+    ran_all_steps: bool = False
+    ego_arrived: bool = False
+    ego_lost: bool = False
+    collision: bool = False
+    collisions_sumo: int = 0
+    collision_steps_box: int = 0
+    first_collision_s: float | None = None
+    collision_partners: list[str] = field(default_factory=list)
+    collision_events: list[list[Any]] = field(default_factory=list)
+    red_light_violations: int = 0
+    yellow_crossings: int = 0
+    stop_lines_crossed: int = 0
+    light_events: list[list[Any]] = field(default_factory=list)
+    progress_m: float = 0.0
+    progress_before_collision_m: float = 0.0
+    goal_m: float = 0.0
+    route_completion: float = 0.0
+    route_completed: bool = False
+    off_route_steps: int = 0
+    off_road_steps: int = 0
+    mean_speed_mps: float = 0.0
+    mean_abs_jerk: float = 0.0
+    p95_abs_jerk: float = 0.0
+    max_abs_jerk: float = 0.0
+    latency_ms_p50: float | None = None
+    latency_ms_p99: float | None = None
+    server_ms_p50: float | None = None
+    request_build_ms_p50: float | None = None
+    latencies_ms: list[float] = field(default_factory=list)
+    plan_errors: int = 0
+    move_errors: int = 0
+    statuses: dict[str, int] = field(default_factory=dict)
+    fallback_reasons: dict[str, int] = field(default_factory=dict)
+    setup_s: float = 0.0
+    wall_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def episode_seeds(first: int, n: int) -> list[int]:
+    """The first ``n`` test-split network seeds (``s % 10 == 9``) at or above ``first``."""
+    start = int(first) + (9 - int(first) % 10) % 10
+    return [start + 10 * i for i in range(int(n))]
