@@ -11,8 +11,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from clients.closed_loop.config import DEFAULT_URL, DRIVERS, EpisodeConfig, episode_seeds
+from clients.closed_loop.config import (
+    DEFAULT_DURATION_S,
+    DEFAULT_URL,
+    DRIVERS,
+    EpisodeConfig,
+    episode_seeds,
+)
 from clients.closed_loop.episode import run_episodes
+from clients.closed_loop.estimation import LAG
 from clients.closed_loop.report import (
     TABLE_HEADER,
     episode_line,
@@ -20,6 +27,7 @@ from clients.closed_loop.report import (
     summarize,
     table_row,
 )
+from riskmap.sim.kinds import KINDS
 
 
 # ---------------------------------------------------------------------------------------------
@@ -45,17 +53,61 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="sent as X-API-Key (default: $RISKMAP_API_KEY)",
     )
     p.add_argument("--driver", choices=DRIVERS, default="service", help="who drives the ego")
+    p.add_argument(
+        "--kind",
+        choices=KINDS,
+        default="generated",
+        help="scenario kind: the training data's generator (generated), 3-lane netgenerate "
+        "networks (random, grid), junctions with turn lanes (turns), real city networks (city)",
+    )
     p.add_argument("--episodes", type=int, default=5, help="episodes (5)")
     p.add_argument(
         "--seed",
         type=int,
         default=0,
-        help="first network seed: episodes take the test-split seeds (s %% 10 == 9) from here",
+        help="first seed: generated takes the test-split seeds (s %% 10 == 9) from here, the "
+        "other kinds seed, seed + 1, ...",
+    )
+    p.add_argument("--seeds", type=_seed_list, default=None, help="explicit seeds, e.g. 9,19,29")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=DEFAULT_DURATION_S,
+        help=f"controlled seconds ({DEFAULT_DURATION_S:.0f})",
+    )
+    est = p.add_argument_group("state estimation (what the planner is told about the ego)")
+    est.add_argument(
+        "--speed-from-positions",
+        action="store_true",
+        help="the ego's speed and velocity are its differenced positions over the last step "
+        "(a position-only estimator: half a step late)",
+    )
+    est.add_argument(
+        "--position-noise",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="Gaussian noise of std M metres on each reported ego position (per axis)",
+    )
+    est.add_argument(
+        "--speed-noise",
+        type=float,
+        default=0.0,
+        metavar="MPS",
+        help="Gaussian noise of std MPS m/s on each reported ego speed",
+    )
+    est.add_argument(
+        "--lag",
+        action="store_true",
+        help=f"shorthand for --speed-from-positions --position-noise {LAG.position_noise_m} "
+        f"--speed-noise {LAG.speed_noise_mps}",
     )
     p.add_argument(
-        "--seeds", type=_seed_list, default=None, help="explicit network seeds, e.g. 9,19,29"
+        "--draw-failures",
+        metavar="DIR",
+        default=None,
+        help="draw each failure (collision, red light, stuck) to a PNG in DIR",
     )
-    p.add_argument("--duration", type=float, default=20.0, help="controlled seconds (20)")
     p.add_argument("--samples", type=int, default=100, help="options.num_samples (100)")
     p.add_argument("--warmup", type=float, default=60.0, help="SUMO warm-up seconds (60)")
     p.add_argument("--radius", type=float, default=60.0, help="request radius, m (60)")
@@ -86,12 +138,19 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
 
 def configs_from_args(args: argparse.Namespace, driver: str | None = None) -> list[EpisodeConfig]:
     """The episodes ``args`` ask for (``driver`` overrides ``args.driver``)."""
-    seeds = args.seeds if args.seeds else episode_seeds(args.seed, args.episodes)
+    kind = getattr(args, "kind", "generated")
+    seeds = args.seeds if args.seeds else episode_seeds(args.seed, args.episodes, kind)
+    lag = getattr(args, "lag", False)
     return [
         EpisodeConfig(
             seed=s,
             driver=driver or args.driver,
             duration_s=args.duration,
+            kind=kind,
+            speed_from_positions=lag or getattr(args, "speed_from_positions", False),
+            position_noise_m=LAG.position_noise_m if lag else getattr(args, "position_noise", 0.0),
+            speed_noise_mps=LAG.speed_noise_mps if lag else getattr(args, "speed_noise", 0.0),
+            draw_failures=getattr(args, "draw_failures", None),
             url=args.url,
             encoding=args.encoding,
             timeout_s=args.timeout,

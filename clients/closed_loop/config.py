@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from riskmap.sim.kinds import KINDS
+
 DEFAULT_URL = "http://127.0.0.1:8000"
 DRIVERS: tuple[str, ...] = ("service", "sumo", "blind")
 BLIND_SPEED = 8.0  # m/s: the "blind" driver's constant speed along the lane chain
@@ -16,18 +18,30 @@ HINT_MIN_SPEED = 10.0  # m/s: the hint points are spaced at least this fast (>= 
 LANE_CROP_M = 120.0  # m beyond the radius: lanes kept for the route lines' successors
 DIVERGE_ROOM_M = 60.0  # m: a lane leaving the route is a reference line while its end is further
 TLS_MIN_M, TLS_MAX_M = 20.0, 150.0  # m: the ego's next traffic light is this far ahead
-AFTER_TLS_M = 60.0  # m: the ego's route goes on at least this far past that light
-GOAL_PAST_M = 25.0  # m: the goal lies this far past the first signalised stop line
+EGO_CANDIDATES = 24  # cars whose routes are drawn before the best one is taken
+EGO_ENOUGH = 4  # ... or fewer, once this many offer a route of tier 0
 ON_ROUTE_M = 6.5  # m: farther from the lane chain counts as off the route (two lanes over)
 BOX_CHECK_M = 20.0  # m: objects whose front is this close to the ego's are box-checked
 SELECT_WINDOW_S = 30.0  # s after the warm-up within which an ego must be found
 FALLBACK_DECEL = 3.0  # m/s^2: braking without any plan
 EGO_SEED_TAG = 0x65676F  # "ego"
 PARK_SEED_TAG = 0x7061726B  # "park", as riskmap.sim.simulate draws the parked cars
+NOISE_SEED_TAG = 0x6E6F6973  # "nois": the estimation noise
+DEFAULT_DURATION_S = 40.0
+# standstill with a free path (clients.closed_loop.checks)
+STANDSTILL_MPS = 0.2  # m/s: slower is standing still
+STUCK_S = 10.0  # s: a longer stretch at standstill with a free path is "stuck"
+FREE_AHEAD_M = 25.0  # m of route ahead of the front bumper that must be clear
+FREE_MARGIN_M = 0.5  # m beside the ego's half width: the corridor's half width
+FREE_PREDICT_S = (0.0, 1.0, 2.0, 3.0)  # s: agents at constant velocity must stay out this long
+FREE_LIGHT_M = 50.0  # m: a red or yellow stop line this close ahead explains a stop
 
 EPISODE_KEYS: tuple[str, ...] = (
     "seed",
+    "kind",
+    "world",
     "driver",
+    "estimation",
     "ego_id",
     "ego_type",
     "steps",
@@ -47,6 +61,16 @@ EPISODE_KEYS: tuple[str, ...] = (
     "goal_m",
     "route_completion",
     "route_completed",
+    "route_m",
+    "route_junctions",
+    "route_signals",
+    "route_turns",
+    "route_target",
+    "route_tier",
+    "parked_near_route",
+    "standstill_free_s",
+    "stuck_longest_s",
+    "stuck",
     "off_route_steps",
     "off_road_steps",
     "mean_speed_mps",
@@ -78,12 +102,19 @@ class EpisodeConfig:
     """One episode (seconds, metres).
 
     Attributes:
-        seed: the network seed (also SUMO's, the traffic's and the ego draw's); a test-split seed
-            unless the caller knows better.
+        seed: the episode's seed (the network's, SUMO's, the traffic's, the ego and route draw's
+            and the noise's); for ``kind="generated"`` a test-split network seed unless the
+            caller knows better.
+        kind: the scenario kind (:data:`riskmap.sim.kinds.KINDS`).
         driver: ``"service"`` (plans from ``url``), ``"sumo"`` (SUMO's own driver) or
             ``"blind"`` (a check of the checks: the ego follows its lane chain at a constant
             8 m/s, blind to lights and traffic).
         duration_s: controlled time; ``round(duration_s / 0.1)`` steps.
+        speed_from_positions, position_noise_m, speed_noise_mps: what the planner is told about
+            the ego (:class:`clients.closed_loop.estimation.Estimation`); the executed motion
+            is the plan's whatever they are.
+        draw_failures: a folder: each failure (collision, red light, stuck) is drawn there as a
+            PNG of the moment before it (None: nothing drawn).
         url, encoding, timeout_s, retries, api_key: the service and the client's settings.
         samples: ``options.num_samples`` of every request.
         warmup_s: SUMO traffic before the ego is chosen.
@@ -94,7 +125,12 @@ class EpisodeConfig:
 
     seed: int
     driver: str = "service"
-    duration_s: float = 20.0
+    duration_s: float = DEFAULT_DURATION_S
+    kind: str = "generated"
+    speed_from_positions: bool = False
+    position_noise_m: float = 0.0
+    speed_noise_mps: float = 0.0
+    draw_failures: str | None = None
     url: str = DEFAULT_URL
     encoding: str = "msgpack"
     timeout_s: float = 10.0
@@ -112,6 +148,26 @@ class EpisodeConfig:
             raise ValueError(f"duration_s must be in (0, 600], got {self.duration_s}")
         if self.warmup_s < 5.0:
             raise ValueError(f"warmup_s must be >= 5 s, got {self.warmup_s}")
+        if self.kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {self.kind!r}")
+        if not (0.0 <= self.position_noise_m <= 5.0 and 0.0 <= self.speed_noise_mps <= 5.0):
+            raise ValueError(
+                "position_noise_m and speed_noise_mps must be in [0, 5], got "
+                f"{self.position_noise_m}, {self.speed_noise_mps}"
+            )
+
+    @property
+    def lagged(self) -> bool:
+        """Whether the planner is told anything but the exact executed state."""
+        return self.speed_from_positions or self.position_noise_m > 0 or self.speed_noise_mps > 0
+
+    @property
+    def estimation(self) -> dict[str, Any]:
+        return {
+            "speed_from_positions": self.speed_from_positions,
+            "position_noise_m": self.position_noise_m,
+            "speed_noise_mps": self.speed_noise_mps,
+        }
 
 
 @dataclass
@@ -119,7 +175,10 @@ class EpisodeResult:
     """The metrics of one episode (all in SUMO's network frame; m, s, m/s, m/s^3, ms).
 
     Attributes:
-        seed, driver, ego_id, ego_type: the episode, who drove, the ego vehicle and its vType.
+        seed, kind, driver, ego_id, ego_type: the episode, its scenario kind, who drove, the ego
+            vehicle and its vType; ``world`` names the network (``generated/grid``,
+            ``city/ingolstadt``, ...), ``estimation`` what the planner was told (see
+            :class:`EpisodeConfig`).
         steps, steps_planned: 0.1 s steps run and asked for; ``ran_all_steps`` when equal.
         ego_arrived: the ego reached the end of its route and SUMO removed it (the episode ended);
             ``ego_lost``: it disappeared otherwise (e.g. SUMO could not place it).
@@ -135,8 +194,19 @@ class EpisodeResult:
         stop_lines_crossed: signalled stop lines crossed in all.
         light_events: ``[t, lane id, state]`` of every crossing.
         progress_m: distance along the route's lane chain made good (while within 6.5 m of it).
-        goal_m: distance from the start to the goal (25 m past the first signalised stop line).
+        goal_m: distance along the lane chain from the start to the route's end.
         route_completion: ``min(progress_m / goal_m, 1)``; ``route_completed`` when it is 1.
+        route_m, route_junctions, route_signals, route_turns: the drawn route
+            (:mod:`clients.closed_loop.routes`): its length from the ego, the junctions (3+ arms)
+            and signalised crossings on it, the turn at each junction;
+            ``route_target`` ``{"turn", "signals"}`` what was asked for and ``route_tier`` how
+            well the route meets it (0: fully).
+        parked_near_route: parked cars within 3 m of the route's lane chain.
+        standstill_free_s: time at standstill (< 0.2 m/s) with a free path
+            (:mod:`clients.closed_loop.checks`); ``stuck_longest_s`` its longest stretch,
+            ``stuck`` whether that exceeded 10 s, ``stuck_events`` ``[t start, seconds, x, y]``
+            of every stretch over 10 s.
+        failure_drawings: the PNGs drawn (``draw_failures``).
         progress_before_collision_m: the same up to the first collision.
         off_route_steps: steps with the ego more than 6.5 m from the lane chain;
             ``off_road_steps``: steps where SUMO had the ego on no lane at all.
@@ -156,6 +226,9 @@ class EpisodeResult:
 
     seed: int
     driver: str
+    kind: str = "generated"
+    world: str = ""
+    estimation: dict[str, Any] = field(default_factory=dict)
     ego_id: str = ""
     ego_type: str = ""
     steps: int = 0
@@ -178,6 +251,18 @@ class EpisodeResult:
     goal_m: float = 0.0
     route_completion: float = 0.0
     route_completed: bool = False
+    route_m: float = 0.0
+    route_junctions: int = 0
+    route_signals: int = 0
+    route_turns: list[str] = field(default_factory=list)
+    route_target: dict[str, Any] = field(default_factory=dict)
+    route_tier: int = 0
+    parked_near_route: int = 0
+    standstill_free_s: float = 0.0
+    stuck_longest_s: float = 0.0
+    stuck: bool = False
+    stuck_events: list[list[float]] = field(default_factory=list)
+    failure_drawings: list[str] = field(default_factory=list)
     off_route_steps: int = 0
     off_road_steps: int = 0
     mean_speed_mps: float = 0.0
@@ -200,7 +285,17 @@ class EpisodeResult:
         return asdict(self)
 
 
-def episode_seeds(first: int, n: int) -> list[int]:
-    """The first ``n`` test-split network seeds (``s % 10 == 9``) at or above ``first``."""
+def episode_seeds(first: int, n: int, kind: str = "generated") -> list[int]:
+    """The seeds of ``n`` episodes from ``first``: for ``generated`` the first ``n`` test-split
+    network seeds (``s % 10 == 9``) at or above ``first``, for the other kinds (networks the
+    training data never had) ``first, first + 1, ...``."""
+    if kind != "generated":
+        return [int(first) + i for i in range(int(n))]
     start = int(first) + (9 - int(first) % 10) % 10
     return [start + 10 * i for i in range(int(n))]
+
+
+def route_ordinal(seed: int, kind: str) -> int:
+    """The episode's place in the turn mix (:func:`clients.closed_loop.routes.route_target`):
+    consecutive episodes of :func:`episode_seeds` get consecutive ordinals."""
+    return int(seed) // 10 if kind == "generated" else int(seed)

@@ -1,4 +1,5 @@
-"""Who moves the ego: the service's plan, the blind check driver, the fallback."""
+"""Who moves the ego, behind one protocol (:class:`Driver`): the service's plan, SUMO's own
+driver, the blind check driver; and how a trajectory row is executed (:func:`command`)."""
 
 from __future__ import annotations
 
@@ -6,80 +7,197 @@ import math
 import re
 import sys
 import time
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
-from clients.closed_loop.config import BLIND_SPEED, DT, FALLBACK_DECEL
+from clients.closed_loop.config import BLIND_SPEED, DT, FALLBACK_DECEL, EpisodeConfig
 from clients.closed_loop.route import yaw_to_compass
 from riskmap.types import NDArrayF64
 
 
-class _DriverMixin:
-    """Control of :class:`clients.closed_loop.episode._Episode`."""
+@dataclass(frozen=True)
+class Order:
+    """One step to execute: trajectory row ``row`` ``[t, x, y, yaw, v, a]`` (box centre, map
+    frame) planned from pose ``origin`` ``[x, y, yaw]`` (the ego as the planner was told it;
+    None: the true pose). :func:`command` moves the ego by the row's displacement from
+    ``origin``, applied at the ego's true pose, at the row's speed."""
 
-    def _command(self, row: NDArrayF64) -> None:
-        """Put the ego at trajectory row [t, x, y, yaw, v, a] (box centre) for the next step."""
-        ls, ego = self.ls, self.ego
-        _, x, y, yaw, v, _ = (float(c) for c in row)
-        half = 0.5 * float(self.ego_size[0])
-        fx, fy = x + half * math.cos(yaw), y + half * math.sin(yaw)
-        angle = yaw_to_compass(yaw)
-        try:
-            ls.vehicle.moveToXY(ego, "", -1, fx, fy, angle=angle, keepRoute=3)
-        except ls.TraCIException:
-            self.result.move_errors += 1
-            ls.vehicle.moveToXY(ego, "", -1, fx, fy, angle=angle, keepRoute=2)
-        ls.vehicle.setSpeed(ego, max(v, 0.0))
-        self.commanded = np.array([x, y, yaw, v * math.cos(yaw), v * math.sin(yaw)])
-        self.commanded_speed = max(v, 0.0)
+    row: NDArrayF64
+    origin: NDArrayF64 | None = None
 
-    def _next_row(self, client: Any, step: int, timing: dict[str, list[float]]) -> NDArrayF64:
-        """Plan (or fall back) and return the trajectory row to execute next."""
+
+class Driver(Protocol):
+    """One driver of the ego. ``row`` is called once per 0.1 s step before SUMO steps."""
+
+    name: str
+    request: dict[str, Any] | None  # the request of the last row (None: none was built)
+    plan: NDArrayF64 | None  # the trajectory (T, 6) that row came from (None: none)
+
+    def row(self, ep: Any, step: int) -> Order | None:
+        """What to execute this step (see :class:`Order`), or None where SUMO drives the ego
+        itself. ``ep`` is the running episode."""
+        ...
+
+    def finish(self, ep: Any) -> None:
+        """Write the driver's own metrics into ``ep.result`` and release what it holds."""
+        ...
+
+
+class SumoDriver:
+    """SUMO's own driver (the reference): the ego is left to SUMO."""
+
+    name = "sumo"
+
+    def __init__(self) -> None:
+        self.request: dict[str, Any] | None = None
+        self.plan: NDArrayF64 | None = None
+
+    def row(self, ep: Any, step: int) -> Order | None:
+        return None
+
+    def finish(self, ep: Any) -> None:
+        return None
+
+
+class BlindDriver(SumoDriver):
+    """A check of the checks: BLIND_SPEED m/s along the lane chain, whatever is in the way."""
+
+    name = "blind"
+
+    def row(self, ep: Any, step: int) -> Order | None:
+        s = ep.s_near + BLIND_SPEED * DT
+        a, b = ep.chain.points_at(np.array([s, s + 0.5]))
+        yaw = math.atan2(b[1] - a[1], b[0] - a[0])
+        return Order(np.array([DT, a[0], a[1], yaw, BLIND_SPEED, 0.0]))
+
+
+def fallback_row(state: NDArrayF64, decel: float = FALLBACK_DECEL) -> NDArrayF64:
+    """A ``decel`` m/s^2 stop along the heading from box state ``state`` [x, y, yaw, vx, vy]:
+    the trajectory row 0.1 s on."""
+    x, y, yaw, vx, vy = (float(v) for v in state)
+    v0 = float(np.hypot(vx, vy))
+    v1 = max(v0 - decel * DT, 0.0)
+    ds = 0.5 * (v0 + v1) * DT
+    return np.array([DT, x + ds * np.cos(yaw), y + ds * np.sin(yaw), yaw, v1, -decel])
+
+
+class ServiceDriver:
+    """Plans from the service each step; a failed plan follows the previous plan one step
+    further, or brakes at FALLBACK_DECEL without one."""
+
+    name = "service"
+
+    def __init__(self, cfg: EpisodeConfig, verbose: bool = False) -> None:
+        from clients.client import PlanClient
+
+        self.cfg, self.verbose = cfg, verbose
+        self.client = PlanClient(
+            cfg.url,
+            encoding=cfg.encoding,  # type: ignore[arg-type]
+            timeout=cfg.timeout_s,
+            retries=cfg.retries,
+            api_key=cfg.api_key,
+            seed=cfg.seed,
+        )
+        self.timing: dict[str, list[float]] = {"build": [], "latency": [], "server": []}
+        self.request: dict[str, Any] | None = None
+        self.plan: NDArrayF64 | None = None
+        self.plan_age = 0
+
+    def row(self, ep: Any, step: int) -> Order | None:
         from clients.results import PlanClientError
 
         t0 = time.perf_counter()
-        doc = self.request(step)
+        doc = self.request = ep.request(step)
         t1 = time.perf_counter()
-        timing["build"].append((t1 - t0) * 1e3)
-        statuses = self.result.statuses
+        self.timing["build"].append((t1 - t0) * 1e3)
+        result = ep.result
+        statuses = result.statuses
         try:
-            res = client.plan(doc)
+            res = self.client.plan(doc)
         except PlanClientError as exc:
-            self.result.plan_errors += 1
+            result.plan_errors += 1
             statuses["error"] = statuses.get("error", 0) + 1
             if self.verbose:
                 print(f"  seed {self.cfg.seed} step {step}: plan failed: {exc}", file=sys.stderr)
-            return self._fallback_row()
-        timing["latency"].append((time.perf_counter() - t1) * 1e3)
+            return self._fallback(ep.ego_hist[-1])
+        self.timing["latency"].append((time.perf_counter() - t1) * 1e3)
         total = res.timing_ms.get("total")
         if total is not None:
-            timing["server"].append(float(total))
+            self.timing["server"].append(float(total))
         statuses[res.status] = statuses.get(res.status, 0) + 1
         if res.status == "fallback":
             for w in res.warnings or ["(no warning)"]:
                 key = re.sub(r"[0-9]+(\.[0-9]+)?", "#", str(w))[:160]
-                self.result.fallback_reasons[key] = self.result.fallback_reasons.get(key, 0) + 1
+                result.fallback_reasons[key] = result.fallback_reasons.get(key, 0) + 1
         self.plan = np.asarray(res.trajectory, dtype=np.float64)
         self.plan_age = 0
-        return self.plan[0]
+        last = doc["ego"]["states"][-1]  # [t, x, y, yaw, vx, vy]: where the planner started
+        return Order(self.plan[0], np.array(last[1:4], dtype=np.float64))
 
-    def _blind_row(self) -> NDArrayF64:
-        """The "blind" driver: BLIND_SPEED m/s along the lane chain, whatever is in the way."""
-        s = self.s_near + BLIND_SPEED * DT
-        a, b = self.chain.points_at(np.array([s, s + 0.5]))
-        yaw = math.atan2(b[1] - a[1], b[0] - a[0])
-        return np.array([DT, a[0], a[1], yaw, BLIND_SPEED, 0.0])
-
-    def _fallback_row(self) -> NDArrayF64:
-        """The previous plan one step further, or a 3 m/s^2 stop along the heading."""
+    def _fallback(self, state: NDArrayF64) -> Order:
         if self.plan is not None and self.plan_age + 1 < self.plan.shape[0]:
             self.plan_age += 1
-            return self.plan[self.plan_age]
-        x, y, yaw, vx, vy = self.ego_hist[-1]
-        v0 = float(np.hypot(vx, vy))
-        v1 = max(v0 - FALLBACK_DECEL * DT, 0.0)
-        ds = 0.5 * (v0 + v1) * DT
-        return np.array([DT, x + ds * np.cos(yaw), y + ds * np.sin(yaw), yaw, v1, -FALLBACK_DECEL])
+            return Order(self.plan[self.plan_age], self.plan[self.plan_age - 1, 1:4])
+        return Order(fallback_row(state))
 
-    # -- checks -------------------------------------------------------------------------------
+    def finish(self, ep: Any) -> None:
+        from clients.closed_loop.report import percentile
+
+        r, timing = ep.result, self.timing
+        r.latencies_ms = [round(v, 3) for v in timing["latency"]]
+        r.latency_ms_p50 = percentile(timing["latency"], 50)
+        r.latency_ms_p99 = percentile(timing["latency"], 99)
+        r.server_ms_p50 = percentile(timing["server"], 50)
+        r.request_build_ms_p50 = percentile(timing["build"], 50)
+        self.client.close()
+
+
+def make_driver(cfg: EpisodeConfig, verbose: bool = False) -> Driver:
+    """The driver ``cfg.driver`` names."""
+    if cfg.driver == "service":
+        return ServiceDriver(cfg, verbose)
+    return BlindDriver() if cfg.driver == "blind" else SumoDriver()
+
+
+def command(ep: Any, order: Order) -> tuple[NDArrayF64, float]:
+    """Move episode ``ep``'s ego for the next step as ``order`` says: the row's pose, taken
+    relative to ``order.origin`` and applied at the ego's true pose (the same pose where the
+    planner was told the truth; with an estimate, a controller executing the plan's motion, not
+    its absolute coordinates in the estimate's frame), and the row's speed. SUMO gets the front
+    bumper ``centre + length/2 (cos yaw, sin yaw)`` and compass angle through
+    ``moveToXY(keepRoute=3)`` (keepRoute=2 where SUMO refuses, counted in ``move_errors``) and
+    ``setSpeed``. Returns the new box state [x, y, yaw, vx, vy] and speed (m/s)."""
+    ls, ego = ep.ls, ep.ego
+    x, y, yaw = relative_pose(order.row[1:4], order.origin, ep.ego_hist[-1, :3])
+    v = float(order.row[4])
+    half = 0.5 * float(ep.ego_size[0])
+    fx, fy = x + half * math.cos(yaw), y + half * math.sin(yaw)
+    angle = yaw_to_compass(yaw)
+    try:
+        ls.vehicle.moveToXY(ego, "", -1, fx, fy, angle=angle, keepRoute=3)
+    except ls.TraCIException:
+        ep.result.move_errors += 1
+        ls.vehicle.moveToXY(ego, "", -1, fx, fy, angle=angle, keepRoute=2)
+    speed = max(v, 0.0)
+    ls.vehicle.setSpeed(ego, speed)
+    return np.array([x, y, yaw, v * math.cos(yaw), v * math.sin(yaw)]), speed
+
+
+def relative_pose(
+    pose: NDArrayF64, origin: NDArrayF64 | None, actual: NDArrayF64
+) -> tuple[float, float, float]:
+    """Pose ``pose`` [x, y, yaw] (m, rad) given relative to ``origin`` [x, y, yaw], moved to
+    ``actual`` [x, y, yaw]: the same displacement in the same body frame, the same turn.
+    ``origin`` None (or equal to ``actual``) returns ``pose`` itself."""
+    x, y, yaw = (float(v) for v in pose)
+    if origin is None:
+        return x, y, yaw
+    ox, oy, oyaw = (float(v) for v in origin)
+    ax_, ay, ayaw = (float(v) for v in actual)
+    dyaw = ayaw - oyaw
+    c, s = math.cos(dyaw), math.sin(dyaw)
+    dx, dy = x - ox, y - oy
+    return ax_ + c * dx - s * dy, ay + s * dx + c * dy, yaw + dyaw

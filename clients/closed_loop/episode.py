@@ -13,38 +13,36 @@ from typing import Any
 import numpy as np
 
 from clients.closed_loop.checks import _CheckMixin
-from clients.closed_loop.config import DT, EpisodeConfig, EpisodeResult, EpisodeSetupError
-from clients.closed_loop.drivers import _DriverMixin
+from clients.closed_loop.config import (
+    DT,
+    STUCK_S,
+    EpisodeConfig,
+    EpisodeResult,
+    EpisodeSetupError,
+)
+from clients.closed_loop.drivers import Driver, command, make_driver
+from clients.closed_loop.estimation import EgoEstimator, Estimation
+from clients.closed_loop.failures import FailureDrawer, Snapshot, ego_box
+from clients.closed_loop.report import jerk_stats
 from clients.closed_loop.request import _RequestMixin
 from clients.closed_loop.route import _polygon_box
 from clients.closed_loop.world import _WorldMixin
 from riskmap.scene import SceneError
 from riskmap.sim._tools import SimError
-from riskmap.types import NDArrayF64
 
 
 # ---------------------------------------------------------------------------------------------
 # One episode (runs inside its own process)
 # ---------------------------------------------------------------------------------------------
-def _percentile(values: Sequence[float], q: float) -> float | None:
-    return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if values else None
-
-
-def _jerk_stats(speed: NDArrayF64, dt: float = DT) -> tuple[float, float, float]:
-    """(mean, p95, max) |jerk| m/s^3 of a speed series (T,) m/s sampled every ``dt`` s."""
-    if speed.size < 3:
-        return 0.0, 0.0, 0.0
-    jerk = np.abs(np.diff(speed, n=2)) / dt**2
-    return float(jerk.mean()), float(np.percentile(jerk, 95)), float(jerk.max())
-
-
-class _Episode(_WorldMixin, _RequestMixin, _DriverMixin, _CheckMixin):
+class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
     """Set-up, loop and checks of one episode (libsumo: one per process)."""
 
     def __init__(self, cfg: EpisodeConfig, workdir: Path) -> None:
         self.cfg = cfg
         self.work = workdir
-        self.result = EpisodeResult(seed=cfg.seed, driver=cfg.driver)
+        self.result = EpisodeResult(
+            seed=cfg.seed, driver=cfg.driver, kind=cfg.kind, estimation=cfg.estimation
+        )
         self.result.steps_planned = round(cfg.duration_s / DT)
 
     def run(self, verbose: bool = False) -> EpisodeResult:
@@ -56,36 +54,37 @@ class _Episode(_WorldMixin, _RequestMixin, _DriverMixin, _CheckMixin):
             self.result.setup_s = time.perf_counter() - t_start
             self.pairs: set[tuple[str, str]] = set()
             self.parked_obs = [(ob.id, _polygon_box(ob.polygon)) for ob in self.parked_boxes]
-            self._loop()
+            self.estimator = EgoEstimator(
+                Estimation(
+                    self.cfg.speed_from_positions,
+                    self.cfg.position_noise_m,
+                    self.cfg.speed_noise_mps,
+                ),
+                self.cfg.seed,
+                self.ego_hist,
+            )
+            self.stuck_run = 0.0
+            self.failures = FailureDrawer(self.cfg, self.result.world)
+            self._loop(make_driver(self.cfg, verbose))
         finally:
             if self.started:
                 self.ls.close()
         self.result.wall_s = time.perf_counter() - t_start
         return self.result
 
-    def _loop(self) -> None:
-        cfg, ls, r = self.cfg, self.ls, self.result
-        client = None
-        if cfg.driver == "service":
-            from clients.client import PlanClient
-
-            client = PlanClient(
-                cfg.url,
-                encoding=cfg.encoding,  # type: ignore[arg-type]
-                timeout=cfg.timeout_s,
-                retries=cfg.retries,
-                api_key=cfg.api_key,
-                seed=cfg.seed,
-            )
-        timing: dict[str, list[float]] = {"build": [], "latency": [], "server": []}
+    def _loop(self, driver: Driver) -> None:
+        """Every 0.1 s: the driver's row (or SUMO's own driving), one SUMO step, the checks."""
+        ls, r = self.ls, self.result
         t0 = ls.simulation.getTime()
         try:
             for step in range(r.steps_planned):
+                t = ls.simulation.getTime() - t0
                 before = self.ego_hist[-1].copy()
-                if client is not None:
-                    self._command(self._next_row(client, step, timing))
-                elif cfg.driver == "blind":
-                    self._command(self._blind_row())
+                order = driver.row(self, step)
+                if order is not None:
+                    self.commanded, self.commanded_speed = command(self, order)
+                if self.failures.active:
+                    self._snapshot(t, driver, step)
                 ls.simulationStep()
                 self._record()
                 now = self._ego_now()
@@ -96,12 +95,20 @@ class _Episode(_WorldMixin, _RequestMixin, _DriverMixin, _CheckMixin):
                 after, speed = now
                 self.ego_hist = np.concatenate([self.ego_hist[1:], after[None]])
                 self.ego_valid = np.concatenate([self.ego_valid[1:], [True]])
+                self.estimator.push(after)
                 self.speeds.append(speed)
                 r.steps = step + 1
-                self._check(ls.simulation.getTime() - t0, before, after)
+                t_after = ls.simulation.getTime() - t0
+                events = self._check(t_after, before, after)
+                if self._standstill(t_after, after, speed):
+                    events.append(("stuck", f"{STUCK_S:.0f} s at standstill, path free", ()))
+                for failure, what, ids in events:
+                    path = self.failures.draw(failure, t_after, what, ids)
+                    if path:
+                        r.failure_drawings.append(path)
         finally:
-            if client is not None:
-                client.close()
+            driver.finish(self)
+        self._end_stretch()
         r.ran_all_steps = r.steps == r.steps_planned
         r.progress_m = float(max(self.s_best - self.s_start, 0.0))
         r.progress_before_collision_m = float(max(self.s_clean - self.s_start, 0.0))
@@ -109,13 +116,14 @@ class _Episode(_WorldMixin, _RequestMixin, _DriverMixin, _CheckMixin):
         r.route_completed = r.route_completion >= 1.0 - 1e-9
         sp = np.asarray(self.speeds)
         r.mean_speed_mps = float(sp.mean())
-        r.mean_abs_jerk, r.p95_abs_jerk, r.max_abs_jerk = _jerk_stats(sp)
-        if client is not None:
-            r.latencies_ms = [round(v, 3) for v in timing["latency"]]
-            r.latency_ms_p50 = _percentile(timing["latency"], 50)
-            r.latency_ms_p99 = _percentile(timing["latency"], 99)
-            r.server_ms_p50 = _percentile(timing["server"], 50)
-            r.request_build_ms_p50 = _percentile(timing["build"], 50)
+        r.mean_abs_jerk, r.p95_abs_jerk, r.max_abs_jerk = jerk_stats(sp)
+
+    def _snapshot(self, t: float, driver: Driver, step: int) -> None:
+        """Keep this step's decision for the failure drawings (a request is built for drivers
+        that do not plan)."""
+        request = driver.request if driver.request is not None else self.request(step)
+        plan = driver.plan if driver.request is not None else None
+        self.failures.keep(Snapshot(t, request, plan, ego_box(self.ego_hist[-1], self.ego_size)))
 
 
 def run_episode(cfg: EpisodeConfig, verbose: bool = False) -> dict[str, Any]:
@@ -127,7 +135,12 @@ def run_episode(cfg: EpisodeConfig, verbose: bool = False) -> dict[str, Any]:
         try:
             return _Episode(cfg, work).run(verbose).as_dict()
         except (SimError, SceneError, EpisodeSetupError) as exc:
-            return {"seed": cfg.seed, "driver": cfg.driver, "error": f"{type(exc).__name__}: {exc}"}
+            return {
+                "seed": cfg.seed,
+                "kind": cfg.kind,
+                "driver": cfg.driver,
+                "error": f"{type(exc).__name__}: {exc}",
+            }
 
 
 def run_episodes(
@@ -153,6 +166,7 @@ def run_episodes(
             except Exception as exc:  # a crashed worker: report it, keep the others
                 res = {
                     "seed": configs[i].seed,
+                    "kind": configs[i].kind,
                     "driver": configs[i].driver,
                     "error": f"{type(exc).__name__}: {exc}",
                 }

@@ -8,12 +8,26 @@ from typing import Any
 
 import numpy as np
 
-from clients.closed_loop.episode import _percentile
+from clients.closed_loop.config import DT
+from riskmap.types import NDArrayF64
 
 
 # ---------------------------------------------------------------------------------------------
 # Aggregates
 # ---------------------------------------------------------------------------------------------
+def percentile(values: Sequence[float], q: float) -> float | None:
+    """The ``q``-th percentile of ``values`` (None where there are none)."""
+    return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if values else None
+
+
+def jerk_stats(speed: NDArrayF64, dt: float = DT) -> tuple[float, float, float]:
+    """(mean, p95, max) |jerk| m/s^3 of a speed series (T,) m/s sampled every ``dt`` s."""
+    if speed.size < 3:
+        return 0.0, 0.0, 0.0
+    jerk = np.abs(np.diff(speed, n=2)) / dt**2
+    return float(jerk.mean()), float(np.percentile(jerk, 95)), float(jerk.max())
+
+
 def summarize(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Aggregate episodes (those with an ``error`` are counted, not included).
 
@@ -22,7 +36,11 @@ def summarize(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
     red_light_episodes, yellow_crossings, progress_m_mean, route_completion_mean (fraction),
     route_completed_pct, mean_abs_jerk (mean of episodes), p95_abs_jerk (mean), max_abs_jerk
     (max), latency_ms_p50 / p99 (over every plan), server_ms_p50, request_build_ms_p50
-    (median of episodes), statuses (totals), fallback_pct (of plans), ran_all_steps_pct.
+    (median of episodes), statuses (totals), fallback_pct (of plans), ran_all_steps_pct;
+    stuck_episodes (episodes with a stretch over 10 s at standstill with a free path),
+    stuck_longest_s (the longest stretch of any episode), standstill_free_s_mean; the route
+    mix: route_m_mean, route_tier0_pct (routes exactly as targeted), first_turns (count per
+    turn at the first signal), signals (count per number of signalised crossings).
     """
     ok = [r for r in results if "error" not in r]
     n = len(ok)
@@ -55,16 +73,36 @@ def summarize(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
         p95_abs_jerk=float(np.mean([r["p95_abs_jerk"] for r in ok])),
         max_abs_jerk=float(np.max([r["max_abs_jerk"] for r in ok])),
         mean_speed_mps=float(np.mean([r["mean_speed_mps"] for r in ok])),
-        latency_ms_p50=_percentile(lat, 50),
-        latency_ms_p99=_percentile(lat, 99),
+        latency_ms_p50=percentile(lat, 50),
+        latency_ms_p99=percentile(lat, 99),
         server_ms_p50=float(np.median(server)) if server else None,
         request_build_ms_p50=float(np.median(build)) if build else None,
         statuses=statuses,
         fallback_pct=100.0 * statuses.get("fallback", 0) / plans if plans else None,
         plan_errors=int(sum(r.get("plan_errors", 0) for r in ok)),
         ran_all_steps_pct=pct(r["ran_all_steps"] for r in ok),
+        stuck_episodes=int(sum(bool(r.get("stuck")) for r in ok)),
+        stuck_longest_s=float(max(r.get("stuck_longest_s", 0.0) for r in ok)),
+        standstill_free_s_mean=float(np.mean([r.get("standstill_free_s", 0.0) for r in ok])),
+        route_m_mean=float(np.mean([r.get("route_m", 0.0) for r in ok])),
+        route_tier0_pct=pct(r.get("route_tier", 0) == 0 for r in ok),
+        first_turns=_counts(_first_turn(r) for r in ok),
+        signals=_counts(str(r.get("route_signals", 0)) for r in ok),
     )
     return out
+
+
+def _first_turn(r: dict[str, Any]) -> str:
+    """The turn at the route's first junction (``-``: none)."""
+    turns = r.get("route_turns") or []
+    return str(turns[0]) if turns else "-"
+
+
+def _counts(values: Iterable[str]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for v in values:
+        out[v] = out.get(v, 0) + 1
+    return dict(sorted(out.items()))
 
 
 def progress_ratio(
@@ -102,8 +140,8 @@ def _fmt(v: Any, spec: str = ".1f") -> str:
 
 
 TABLE_HEADER = (
-    f"{'driver':<24} {'eps':>4} {'coll.%':>7} {'(sumo/box)':>11} {'red':>4} {'prog.m':>7} "
-    f"{'vs SUMO%':>8} {'route%':>7} {'done%':>6} {'jerk':>6} {'jerk max':>8} "
+    f"{'driver':<24} {'eps':>4} {'coll.%':>7} {'(sumo/box)':>11} {'red':>4} {'stuck':>5} "
+    f"{'max s':>5} {'prog.m':>7} {'vs SUMO%':>8} {'route%':>7} {'jerk':>6} {'jerk max':>8} "
     f"{'p50 ms':>7} {'p99 ms':>7} {'fallb.%':>7}"
 )
 
@@ -119,8 +157,9 @@ def table_row(name: str, s: dict[str, Any], ratio: dict[str, Any] | None = None)
     )
     return (
         f"{name:<24} {s['episodes']:>4} {_fmt(s['collision_episodes_pct']):>7} {both:>11} "
-        f"{s['red_light_violations']:>4} {_fmt(s['progress_m_mean']):>7} {_fmt(vs):>8} "
-        f"{_fmt(100.0 * s['route_completion_mean']):>7} {_fmt(s['route_completed_pct'], '.0f'):>6} "
+        f"{s['red_light_violations']:>4} {s['stuck_episodes']:>5} "
+        f"{_fmt(s['stuck_longest_s']):>5} {_fmt(s['progress_m_mean']):>7} {_fmt(vs):>8} "
+        f"{_fmt(100.0 * s['route_completion_mean']):>7} "
         f"{_fmt(s['mean_abs_jerk'], '.2f'):>6} {_fmt(s['max_abs_jerk']):>8} "
         f"{_fmt(s['latency_ms_p50']):>7} {_fmt(s['latency_ms_p99']):>7} "
         f"{_fmt(s['fallback_pct']):>7}"
@@ -130,13 +169,17 @@ def table_row(name: str, s: dict[str, Any], ratio: dict[str, Any] | None = None)
 def episode_line(r: dict[str, Any]) -> str:
     """A one-line account of one episode."""
     if "error" in r:
-        return f"seed {r['seed']:>5} {r['driver']:<7} skipped: {r['error']}"
+        return f"{r.get('kind', '?'):<9} seed {r['seed']:>5} {r['driver']:<7} skipped: {r['error']}"
     lat = f" p50 {_fmt(r['latency_ms_p50'])} ms" if r.get("latency_ms_p50") is not None else ""
     coll = f" COLLISION({','.join(r['collision_partners'])})" if r["collision"] else ""
     red = f" RED x{r['red_light_violations']}" if r["red_light_violations"] else ""
+    stuck = f" STUCK {r['stuck_longest_s']:.0f} s" if r.get("stuck") else ""
+    turns = "/".join(t[0] for t in r.get("route_turns") or []) or "-"
     return (
-        f"seed {r['seed']:>5} {r['driver']:<7} ego {r['ego_id']:<6} steps {r['steps']:>4}/"
+        f"{r.get('kind', 'generated'):<9} seed {r['seed']:>5} {r['driver']:<7} "
+        f"ego {r['ego_id']:<6} route {r.get('route_m', 0.0):4.0f} m {turns:<6} "
+        f"steps {r['steps']:>4}/"
         f"{r['steps_planned']} progress {r['progress_m']:6.1f} m of {r['goal_m']:6.1f} "
-        f"v {r['mean_speed_mps']:4.1f} m/s jerk {r['mean_abs_jerk']:5.2f}{lat}{coll}{red} "
+        f"v {r['mean_speed_mps']:4.1f} m/s jerk {r['mean_abs_jerk']:5.2f}{lat}{coll}{red}{stuck} "
         f"({r['wall_s']:.0f} s)"
     )

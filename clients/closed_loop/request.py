@@ -43,7 +43,7 @@ class _RequestMixin:
         N = 1 + near.size
         states = np.zeros((N, K, 5))
         valid = np.zeros((N, K), dtype=bool)
-        states[0, :HISTORY] = self.ego_hist
+        states[0, :HISTORY] = self.estimator.rows  # what the planner is told (estimation)
         valid[0, :HISTORY] = self.ego_valid
         states[1:, :HISTORY] = a_states
         valid[1:, :HISTORY] = a_valid

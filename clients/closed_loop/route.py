@@ -60,9 +60,9 @@ def _lanes_by_edge(lanes: dict[str, Lane]) -> dict[str, list[str]]:
     return on_edge
 
 
-def _links(lanes: dict[str, Lane], lid: str, target: str) -> list[list[str]]:
-    """Paths ``[internal lane ..., lane on target]`` from lane ``lid`` into edge ``target``
-    (through up to 4 junction-internal ``:``-lanes)."""
+def _links(lanes: dict[str, Lane], lid: str, target: str | None) -> list[list[str]]:
+    """Paths ``[internal lane ..., lane on target]`` from lane ``lid`` into edge ``target`` (into
+    any normal lane where ``target`` is None), through up to 4 junction-internal ``:``-lanes."""
     out: list[list[str]] = []
     stack: list[tuple[str, list[str]]] = [(lid, [])]
     while stack:
@@ -73,7 +73,7 @@ def _links(lanes: dict[str, Lane], lid: str, target: str) -> list[list[str]]:
             if nxt.startswith(":"):
                 if len(path) < 4:
                     stack.append((nxt, [*path, nxt]))
-            elif _edge_of(nxt) == target:
+            elif target is None or _edge_of(nxt) == target:
                 out.append([*path, nxt])
     return out
 

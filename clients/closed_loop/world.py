@@ -1,30 +1,42 @@
-"""Setting up an episode's SUMO world: network, traffic, parked cars, warm-up, the ego."""
+"""Setting up an episode's SUMO world: network, traffic, parked cars, warm-up, the ego and its
+route."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
 
 from clients.closed_loop.config import (
-    AFTER_TLS_M,
     BUFFER,
     DT,
+    EGO_CANDIDATES,
+    EGO_ENOUGH,
     EGO_SEED_TAG,
-    GOAL_PAST_M,
     HISTORY,
     PARK_SEED_TAG,
     SELECT_WINDOW_S,
     TLS_MAX_M,
     TLS_MIN_M,
     EpisodeSetupError,
+    route_ordinal,
 )
 from clients.closed_loop.route import RouteChain, RouteLanes, _edge_of, lane_chain
+from clients.closed_loop.routes import (
+    RouteDraw,
+    enumerate_routes,
+    mark_lane_ok,
+    route_target,
+    route_tier,
+    vehicle_successors,
+)
 from clients.closed_loop.tracker import Tracker
+from riskmap.extract import _project
 from riskmap.scene import Lane, StaticObstacle
 from riskmap.sim._tools import import_libsumo
-from riskmap.sim.netmap import NetMap, SignalGroup, read_net_map
-from riskmap.sim.network import NetworkConfig, make_network
+from riskmap.sim.kinds import build_world
+from riskmap.sim.netmap import NetMap, SignalGroup
 from riskmap.sim.simulate import (
     PEDESTRIAN,
     VCLASS_TYPE,
@@ -32,9 +44,11 @@ from riskmap.sim.simulate import (
     SimConfig,
     _obstacles,
     _sumo_args,
+    add_parked,
 )
-from riskmap.sim.traffic import PARKED, choose_parking, make_trips
-from riskmap.types import NDArrayF64
+from riskmap.sim.traffic import choose_parking, make_trips
+
+PARKED_NEAR_M = 3.0  # m: a parked car this close to the lane chain is on the route
 
 
 class _WorldMixin:
@@ -43,50 +57,43 @@ class _WorldMixin:
     # -- set-up ---------------------------------------------------------------------------
     def _setup(self) -> None:
         cfg, seed = self.cfg, self.cfg.seed
-        net_cfg = NetworkConfig.sample(seed)
+        world = self.world = build_world(cfg.kind, seed, self.work)
+        self.result.world = world.name
+        self.netmap: NetMap = world.netmap
         self.sim_cfg = SimConfig(
-            warmup_s=cfg.warmup_s, duration_s=cfg.duration_s + SELECT_WINDOW_S + 5.0
+            traffic=world.traffic,
+            warmup_s=cfg.warmup_s,
+            duration_s=cfg.duration_s + SELECT_WINDOW_S + 5.0,
+            parked=world.parked,
         )
-        net = make_network(seed, self.work, net_cfg)
-        self.netmap: NetMap = read_net_map(net)
         vtypes, routes = make_trips(
-            net,
+            world.net,
             self.netmap,
             self.work,
             seed,
             self.sim_cfg.warmup_s + self.sim_cfg.duration_s,
             self.sim_cfg.traffic,
             self.sim_cfg.car_follow_model,
-            pedestrians=net_cfg.sidewalks,
-            kind=net_cfg.kind,
+            pedestrians=world.pedestrians,
+            kind=world.trip_kind,
+            region=world.region,
         )
         rng = np.random.default_rng([int(seed), PARK_SEED_TAG])
-        parking = choose_parking(self.netmap, self.sim_cfg.parked, rng)
+        parking = choose_parking(
+            _parking_in(self.netmap, world.region), world.parked, rng, world.parking_min_m
+        )
         self.lanes = {ln.id: ln for ln in self.netmap.lanes}
+        self.successors = vehicle_successors(self.lanes)
         self._map_index()
 
         ls = self.ls = import_libsumo()
         import traci.constants as tc
 
         self.tc = tc
-        args = _sumo_args(self.sim_cfg, seed, net, vtypes, routes, self.work, len(parking))
+        args = _sumo_args(self.sim_cfg, seed, world.net, vtypes, routes, self.work, len(parking))
         ls.start([*args, "--collision.mingap-factor", "0"])
         self.started = True
-        self.parked_ids: list[str] = []
-        for i, (edge, lane, pos) in enumerate(parking):  # as riskmap.sim.simulate._run_sumo
-            vid, rid = f"parked{i}", f"parked_route{i}"
-            ls.route.add(rid, [edge])
-            ls.vehicle.add(
-                vid,
-                rid,
-                typeID=PARKED.id,
-                depart="now",
-                departLane=str(lane),
-                departPos=f"{pos:.2f}",
-                departSpeed="0",
-            )
-            ls.vehicle.setStop(vid, edge, pos=pos, laneIndex=lane, duration=1e6)
-            self.parked_ids.append(vid)
+        self.parked_ids: list[str] = add_parked(ls, parking)
         variables = [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED]
         self.j_veh, self.j_per = self.netmap.junction_ids[0], self.netmap.junction_ids[-1]
         ls.junction.subscribeContext(self.j_veh, tc.CMD_GET_VEHICLE_VARIABLE, 1e7, variables)
@@ -104,17 +111,17 @@ class _WorldMixin:
             if k >= n_warm - BUFFER:
                 self._record()
         self.parked_boxes = self._parked()
-        ego = self._select_ego()
+        choice = self._select_ego()
         waited = 0
-        while ego is None and waited < round(SELECT_WINDOW_S / DT):
+        while choice is None and waited < round(SELECT_WINDOW_S / DT):
             for _ in range(10):
                 ls.simulationStep()
                 self._record()
             waited += 10
-            ego = self._select_ego()
-        if ego is None:
+            choice = self._select_ego()
+        if choice is None:
             raise EpisodeSetupError(f"seed {seed}: no car approaching a traffic light")
-        self._take_ego(ego)
+        self._take_ego(*choice)
 
     def _map_index(self) -> None:
         """Bounding boxes of lanes and crosswalks, stop lines as arrays (for cheap crops)."""
@@ -183,11 +190,14 @@ class _WorldMixin:
                 )
         return _obstacles(SimpleNamespace(parked=rows))
 
-    def _select_ego(self) -> str | None:
+    def _select_ego(self) -> tuple[str, RouteDraw] | None:
+        """The ego and its route: among the passenger cars on a normal lane with 1.5 s of
+        history whose next light is 20-150 m ahead, in a seeded order, the routes of up to
+        EGO_CANDIDATES cars are drawn (:func:`enumerate_routes`) and the best tier against the
+        episode's target taken (a seeded draw among the cars, then the routes, that reach it)."""
         ls, tr = self.ls, self.tracker
         parked = set(self.parked_ids)
-        long_route = self.cfg.duration_s * 13.0 + 20.0
-        cands: list[tuple[str, bool]] = []
+        cands: list[str] = []
         for v in sorted(ls.vehicle.getIDList()):
             if v in parked or ls.vehicle.getVehicleClass(v) != "passenger":
                 continue
@@ -202,27 +212,59 @@ class _WorldMixin:
             tls = ls.vehicle.getNextTLS(v)
             if not tls or not TLS_MIN_M <= tls[0][2] <= TLS_MAX_M:
                 continue
-            route = ls.vehicle.getRoute(v)
-            last_len = ls.lane.getLength(f"{route[-1]}_0")
-            remaining = ls.vehicle.getDrivingDistance(v, route[-1], 0.0) + last_len
-            if remaining < tls[0][2] + AFTER_TLS_M:
-                continue
-            cands.append((v, remaining >= long_route))
+            cands.append(v)
         if not cands:
             return None
-        preferred = [v for v, ok in cands if ok] or [v for v, _ in cands]
-        rng = np.random.default_rng([int(self.cfg.seed), EGO_SEED_TAG])
-        return preferred[int(rng.integers(len(preferred)))]
+        seed = int(self.cfg.seed)
+        target = route_target(route_ordinal(seed, self.cfg.kind))
+        rng = np.random.default_rng([seed, EGO_SEED_TAG])
+        best: list[tuple[int, str, list[RouteDraw]]] = []
+        for n, i in enumerate(rng.permutation(len(cands))[:EGO_CANDIDATES]):
+            v = cands[int(i)]
+            routes = enumerate_routes(
+                self.netmap,
+                self.successors,
+                ls.vehicle.getRoadID(v),
+                ls.vehicle.getLanePosition(v),
+                np.random.default_rng([seed, EGO_SEED_TAG, n]),
+            )
+            mark_lane_ok(routes, self.lanes, ls.vehicle.getLaneID(v))
+            if not routes:
+                continue
+            tiers = [route_tier(r, target) for r in routes]
+            low = min(tiers)
+            best.append((low, v, [r for r, k in zip(routes, tiers, strict=True) if k == low]))
+            if sum(1 for k, _, _ in best if k == 0) >= EGO_ENOUGH:
+                break
+        if not best:
+            return None
+        low = min(k for k, _, _ in best)
+        top = [(v, rs) for k, v, rs in best if k == low]
+        ego, routes = top[int(rng.integers(len(top)))]
+        route = routes[int(rng.integers(len(routes)))]
+        self.result.route_tier = low
+        self.result.route_target = {"turn": target.turn, "signals": target.signals}
+        return ego, route
 
-    def _take_ego(self, ego: str) -> None:
+    def _take_ego(self, ego: str, drawn: RouteDraw) -> None:
         ls, r = self.ls, self.result
         self.ego = ego
         r.ego_id = ego
         r.ego_type = ls.vehicle.getTypeID(ego)
         self.ego_size = np.array([ls.vehicle.getLength(ego), ls.vehicle.getWidth(ego)])
-        route = list(ls.vehicle.getRoute(ego))
-        self.route_edges = route[ls.vehicle.getRouteIndex(ego) :]
-        ids = lane_chain(self.lanes, self.route_edges, ls.vehicle.getLaneID(ego))
+        try:
+            ls.vehicle.setRoute(ego, drawn.edges)
+        except ls.TraCIException as exc:
+            raise EpisodeSetupError(
+                f"seed {self.cfg.seed}: SUMO refused the route: {exc}"
+            ) from None
+        self.route_edges = list(drawn.edges)
+        r.route_m = round(drawn.length_m, 2)
+        r.route_junctions, r.route_signals = drawn.junctions, drawn.signals
+        r.route_turns = drawn.turns
+        ids = lane_chain(
+            self.lanes, self.route_edges, ls.vehicle.getLaneID(ego), max_edges=len(drawn.edges)
+        )
         self.chain = RouteChain.build(self.lanes, ids)
         self.route_lanes = RouteLanes.build(self.lanes, self.route_edges)
         self.edge_end = {
@@ -238,18 +280,30 @@ class _WorldMixin:
         self.ego_valid = valid[0].copy()
         s0, _ = self.chain.locate(self.ego_hist[-1, :2], 0.0, behind=0.0, ahead=self.chain.length)
         self.s_start = self.s_near = self.s_best = self.s_clean = s0
-        signal_lanes = {g.lane_id for g in self.signals}
-        goal = self.chain.length
-        for lid, end in zip(self.chain.lane_ids, self.chain.lane_end, strict=True):
-            if lid in signal_lanes and end > s0:
-                goal = min(float(end) + GOAL_PAST_M, self.chain.length)
-                break
-        self.result.goal_m = max(goal - s0, 1.0)
+        self.result.goal_m = max(self.chain.length - s0, 1.0)
+        self.signal_of_lane = {g.lane_id: g for g in self.signals}
+        by_edge: dict[str, list[SignalGroup]] = {}
+        for g in self.signals:
+            by_edge.setdefault(_edge_of(g.lane_id), []).append(g)
+        self.route_signals = [(e, by_edge[e]) for e in self.route_edges if e in by_edge]
+        corners = [ob.polygon for ob in self.parked_boxes]
+        r.parked_near_route = sum(
+            1 for c in corners if float(_project(c, self.chain.line)[0].min()) <= PARKED_NEAR_M
+        )
         self.speeds: list[float] = [float(ls.vehicle.getSpeed(ego))]
-        self.plan: NDArrayF64 | None = None
-        self.plan_age = 0
         if self.cfg.driver != "sumo":
             ls.vehicle.setSpeedMode(ego, 0)
             ls.vehicle.setLaneChangeMode(ego, 0)
 
-    # -- the request ------------------------------------------------------------------------
+
+def _parking_in(netmap: NetMap, region: tuple[float, float, float, float] | None) -> NetMap:
+    """``netmap`` with only the parking lanes whose edge's middle lies in ``region``."""
+    if region is None:
+        return netmap
+    x0, y0, x1, y1 = region
+    keep = []
+    for p in netmap.parking_lanes:
+        mx, my = netmap.edges[p[1]].midpoint
+        if x0 <= mx <= x1 and y0 <= my <= y1:
+            keep.append(p)
+    return replace(netmap, parking_lanes=keep)

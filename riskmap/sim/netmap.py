@@ -18,10 +18,17 @@ y north):
   (``s``traight, ``l``/``L`` left, ``r``/``R`` right, ``t`` turnaround); the stop line is a
   2-point segment across the lane at its end (lane width, perpendicular to the last segment).
 * **Parking candidates**: normal vehicle lanes on edges with at least two vehicle lanes.
+* **Road graph** (for drawing routes): every normal edge with a lane we keep (its end nodes,
+  length, lanes and the classes they admit), every turn from one normal edge into another (the
+  SUMO ``dir`` of its connections and the traffic light controlling it, if any) and the number
+  of arms of every node (distinct neighbouring nodes over those edges).
+
+A ``.net.xml.gz`` is read as well (the networks SUMO ships are partly gzipped).
 """
 
 from __future__ import annotations
 
+import gzip
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +43,8 @@ DEFAULT_LANE_WIDTH = 3.2  # m, SUMO's default when a lane has no width attribute
 DEFAULT_CROSSING_WIDTH = 4.0  # m
 # SUMO vehicle classes; "all" expands to these for the purpose of lane typing
 _CLASSES = ("passenger", "bus", "bicycle", "pedestrian")
+ARM_GAP_DEG = 30.0  # edge directions at a node closer than this are one arm
+ARM_PROBE_M = 10.0  # m along an edge from its node: the point that gives its direction
 
 
 @dataclass
@@ -47,6 +56,36 @@ class SignalGroup:
     link_indices: list[int]
     directions: list[str]
     stop_line: NDArrayF64  # (2, 2) m, left end then right end seen in the driving direction
+
+
+@dataclass
+class EdgeInfo:
+    """One normal edge of the road graph (metres, SUMO's network frame)."""
+
+    id: str
+    from_node: str
+    to_node: str
+    length: float  # m, the longest of its lanes
+    lanes: list[str]  # the ids of the lanes kept (see the module docstring), by index
+    allows: set[str]  # the classes of _CLASSES any of its lanes admits (sidewalks included)
+    midpoint: NDArrayF64  # (2,) m, the middle point of its lanes' shapes
+
+
+@dataclass
+class Turn:
+    """A movement from one normal edge into another through node ``node``.
+
+    ``direction`` is SUMO's ``dir`` of its first connection (``s`` straight, ``l`` / ``L`` left /
+    partly left, ``r`` / ``R`` right / partly right, ``t`` turnaround); ``tls_id`` the traffic
+    light controlling it (None: unsignalised); ``length`` m the longest internal lane it uses.
+    """
+
+    from_edge: str
+    to_edge: str
+    node: str
+    direction: str
+    tls_id: str | None
+    length: float
 
 
 @dataclass
@@ -62,6 +101,12 @@ class NetMap:
     junction_ids: list[str] = field(default_factory=list)
     boundary: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     """(xmin, ymin, xmax, ymax) m of the network."""
+    edges: dict[str, EdgeInfo] = field(default_factory=dict)
+    turns: dict[tuple[str, str], Turn] = field(default_factory=dict)
+    """(from edge, to edge) -> the turn between them (normal edges only)."""
+    node_arms: dict[str, int] = field(default_factory=dict)
+    """Node id -> its arms: the directions in which edges leave or enter it, those within
+    ``ARM_GAP_DEG`` of each other counted once (3+: a junction)."""
 
 
 def _shape(text: str | None, what: str) -> NDArrayF64:
@@ -121,11 +166,36 @@ def stop_line(centerline: NDArrayF64, width: float) -> NDArrayF64:
     return np.stack([centerline[-1] + 0.5 * width * n, centerline[-1] - 0.5 * width * n])
 
 
+def _direction(line: NDArrayF64) -> float:
+    """Angle (rad) from the first point of ``line`` (P, 2) to its point ARM_PROBE_M along it
+    (its last point where it is shorter)."""
+    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    probe = min(ARM_PROBE_M, float(s[-1]))
+    x, y = np.interp(probe, s, line[:, 0]), np.interp(probe, s, line[:, 1])
+    return float(np.arctan2(y - line[0, 1], x - line[0, 0]))
+
+
+def count_arms(angles: NDArrayF64, gap_deg: float = ARM_GAP_DEG) -> int:
+    """Distinct directions among ``angles`` (A,) rad: sorted around the circle, a new arm starts
+    wherever the gap to the previous angle exceeds ``gap_deg``."""
+    if angles.size == 0:
+        return 0
+    a = np.sort(np.remainder(angles, 2.0 * np.pi))
+    gaps = np.diff(np.concatenate([a, a[:1] + 2.0 * np.pi]))
+    arms = int((gaps > np.radians(gap_deg)).sum())
+    return max(arms, 1)
+
+
 def read_net_map(net_path: Path) -> NetMap:
     """Parse a ``.net.xml`` into a :class:`NetMap` (SUMO network frame, m)."""
     try:
-        root = ET.parse(net_path).getroot()
-    except (OSError, ET.ParseError) as exc:
+        if str(net_path).endswith(".gz"):
+            with gzip.open(net_path) as fh:
+                root = ET.parse(fh).getroot()
+        else:
+            root = ET.parse(net_path).getroot()
+    except (OSError, EOFError, ET.ParseError) as exc:
         raise SimError(f"cannot read network {net_path}: {exc}") from None
 
     out = NetMap()
@@ -139,11 +209,19 @@ def read_net_map(net_path: Path) -> NetMap:
     widths: dict[str, float] = {}
     speeds: dict[str, float] = {}
     edge_lanes: dict[str, list[tuple[int, str]]] = {}
+    lane_length: dict[str, float] = {}
+    edge_allows: dict[str, set[str]] = {}
+    edge_nodes: dict[str, tuple[str, str]] = {}
     for edge in root.iter("edge"):
         eid = edge.get("id", "")
         func = edge.get("function", "normal")
+        if func == "normal":
+            edge_nodes[eid] = (edge.get("from", ""), edge.get("to", ""))
+            edge_allows[eid] = set()
         for lane in edge.iter("lane"):
             lid = lane.get("id", "")
+            if func == "normal":
+                edge_allows[eid] |= _allowed(lane)
             if func == "crossing":
                 width = float(lane.get("width", DEFAULT_CROSSING_WIDTH))
                 poly = crossing_polygon(_shape(lane.get("shape"), f"crossing {lid}"), width)
@@ -155,6 +233,7 @@ def read_net_map(net_path: Path) -> NetMap:
             if kind is None:
                 continue
             types[lid] = kind
+            lane_length[lid] = float(lane.get("length", 0.0))
             shapes[lid] = _shape(lane.get("shape"), f"lane {lid}")
             widths[lid] = float(lane.get("width", DEFAULT_LANE_WIDTH))
             speeds[lid] = float(lane.get("speed", 0.0))
@@ -182,6 +261,7 @@ def read_net_map(net_path: Path) -> NetMap:
     # Successors and signal groups from the connections.
     successors: dict[str, list[str]] = {lid: [] for lid in types}
     groups: dict[tuple[str, str], SignalGroup] = {}
+    turns: dict[tuple[str, str], Turn] = {}
     for con in root.iter("connection"):
         src = f"{con.get('from')}_{con.get('fromLane')}"
         if src not in types:
@@ -190,6 +270,15 @@ def read_net_map(net_path: Path) -> NetMap:
         if dst in types and dst not in successors[src]:
             successors[src].append(dst)
         tl = con.get("tl")
+        e_from, e_to = con.get("from", ""), con.get("to", "")
+        if e_from in edge_nodes and e_to in edge_nodes and dst in types:
+            turn = turns.get((e_from, e_to))
+            if turn is None:
+                node = edge_nodes[e_from][1]
+                turn = Turn(e_from, e_to, node, con.get("dir", "s"), tl, 0.0)
+                turns[(e_from, e_to)] = turn
+            if dst.startswith(":"):
+                turn.length = max(turn.length, lane_length.get(dst, 0.0))
         if tl is not None and types[src] in ("vehicle", "bus") and not src.startswith(":"):
             group = groups.get((tl, src))
             if group is None:
@@ -219,6 +308,22 @@ def read_net_map(net_path: Path) -> NetMap:
             elif depth < 4:
                 out_ids.extend(x for x in linked(nxt, depth + 1) if x not in out_ids)
         return out_ids
+
+    # the road graph over the normal edges with a kept lane
+    directions: dict[str, list[float]] = {}
+    for eid, lanes in edge_lanes.items():
+        if eid not in edge_nodes:
+            continue
+        a, b = edge_nodes[eid]
+        ids = [lid for _, lid in sorted(lanes)]
+        mid = np.concatenate([shapes[lid] for lid in ids]).mean(axis=0)
+        length = max(lane_length[lid] for lid in ids)
+        out.edges[eid] = EdgeInfo(eid, a, b, length, ids, edge_allows[eid], mid)
+        line = shapes[ids[0]]
+        directions.setdefault(a, []).append(_direction(line))
+        directions.setdefault(b, []).append(_direction(line[::-1]))
+    out.turns = {k: v for k, v in turns.items() if k[0] in out.edges and k[1] in out.edges}
+    out.node_arms = {n: count_arms(np.array(d)) for n, d in directions.items()}
 
     out.lanes = [
         Lane(

@@ -206,6 +206,29 @@ def _sumo_args(
     ]
 
 
+def add_parked(ls: Any, parking: list[tuple[str, int, float]]) -> list[str]:
+    """Insert the parked cars ``parking`` (edge id, lane index, position m: see
+    :func:`riskmap.sim.traffic.choose_parking`) into the running simulation ``ls`` (libsumo) as
+    vehicles of vType ``parked`` stopped for good (``setStop``, no ``parking``: they block their
+    lane); returns their ids ``parked0``, ``parked1``, ... They appear at the next step."""
+    ids = []
+    for i, (edge, lane, pos) in enumerate(parking):
+        vid, rid = f"parked{i}", f"parked_route{i}"
+        ls.route.add(rid, [edge])
+        ls.vehicle.add(
+            vid,
+            rid,
+            typeID=PARKED.id,
+            depart="now",
+            departLane=str(lane),
+            departPos=f"{pos:.2f}",
+            departSpeed="0",
+        )
+        ls.vehicle.setStop(vid, edge, pos=pos, laneIndex=lane, duration=1e6)
+        ids.append(vid)
+    return ids
+
+
 def _run_sumo(
     config: SimConfig,
     seed: int,
@@ -230,21 +253,7 @@ def _run_sumo(
     t0 = time.perf_counter()
     ls.start(_sumo_args(config, seed, net, vtypes, routes, workdir, len(parking)))
     try:
-        parked_ids = []
-        for i, (edge, lane, pos) in enumerate(parking):
-            vid, rid = f"parked{i}", f"parked_route{i}"
-            ls.route.add(rid, [edge])
-            ls.vehicle.add(
-                vid,
-                rid,
-                typeID=PARKED.id,
-                depart="now",
-                departLane=str(lane),
-                departPos=f"{pos:.2f}",
-                departSpeed="0",
-            )
-            ls.vehicle.setStop(vid, edge, pos=pos, laneIndex=lane, duration=1e6)
-            parked_ids.append(vid)
+        parked_ids = add_parked(ls, parking)
         parked_set = set(parked_ids)
         variables = [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED]
         j_veh, j_per = netmap.junction_ids[0], netmap.junction_ids[-1]

@@ -124,14 +124,21 @@ def write_vtypes(path: Path, mix: TrafficMix, car_follow_model: str) -> None:
 TRIP_TIME_FACTOR: dict[str, float] = {"grid": 1.5, "random": 0.9, "spider": 0.85}
 
 
-def insertion_period(netmap: NetMap, target: float, mean_speed: float, kind: str = "") -> float:
+def insertion_period(
+    netmap: NetMap,
+    target: float,
+    mean_speed: float,
+    kind: str = "",
+    boundary: tuple[float, float, float, float] | None = None,
+) -> float:
     """Seconds between insertions so that about ``target`` trips run at once (Little's law).
 
-    Trip length ~0.5 (width + height) of the network's bounding box (m), travelled at ~45 % of
-    the mean speed limit ``mean_speed`` (m/s; junctions, lights and queues), times the measured
+    Trip length ~0.5 (width + height) of the network's bounding box (m; ``boundary`` instead
+    where given: the region the trips keep to), travelled at ~45 % of the mean speed limit
+    ``mean_speed`` (m/s; junctions, lights and queues), times the measured
     :data:`TRIP_TIME_FACTOR` of the network ``kind``.
     """
-    x0, y0, x1, y1 = netmap.boundary
+    x0, y0, x1, y1 = boundary or netmap.boundary
     trip_m = 0.5 * ((x1 - x0) + (y1 - y0))
     trip_s = trip_m / max(0.45 * mean_speed, 1.0) * TRIP_TIME_FACTOR.get(kind, 1.0)
     return float(np.clip(trip_s / max(target, 1e-3), 0.05, 60.0))
@@ -140,6 +147,27 @@ def insertion_period(netmap: NetMap, target: float, mean_speed: float, kind: str
 def _periods(period: float) -> list[str]:
     """randomTrips ``--period`` values for 4 equal intervals: 2.5x the rate in the first."""
     return [f"{period / 2.5:.4f}"] + [f"{period:.4f}"] * 3
+
+
+def write_region_weights(
+    netmap: NetMap, region: tuple[float, float, float, float], vclass: str, prefix: Path
+) -> bool:
+    """randomTrips weight files (``prefix.src.xml``, ``prefix.dst.xml``) that let trips start
+    and end only on the edges admitting ``vclass`` whose middle lies in ``region`` (xmin, ymin,
+    xmax, ymax m), weighted by length. Returns False (and writes nothing) where there is none."""
+    x0, y0, x1, y1 = region
+    rows = [
+        f'    <edge id="{e.id}" value="{e.length:.2f}"/>'
+        for e in netmap.edges.values()
+        if vclass in e.allows and x0 <= e.midpoint[0] <= x1 and y0 <= e.midpoint[1] <= y1
+    ]
+    if not rows:
+        return False
+    body = '<edgedata>\n  <interval id="region" begin="0" end="1e9">\n'
+    body += "\n".join(rows) + "\n  </interval>\n</edgedata>\n"
+    for suffix in (".src.xml", ".dst.xml"):
+        Path(f"{prefix}{suffix}").write_text(body)
+    return True
 
 
 def make_trips(
@@ -152,12 +180,15 @@ def make_trips(
     car_follow_model: str,
     pedestrians: bool,
     kind: str = "",
+    region: tuple[float, float, float, float] | None = None,
 ) -> tuple[Path, list[Path]]:
     """Write vTypes and trips for ``[0, end_s]`` s; returns (vtype file, route/trip files).
 
     Three seeded ``randomTrips.py`` runs in parallel: motor vehicles (``type="motor"``),
     bicycles and, if ``pedestrians``, walking persons (at most 400 m walks). ``kind`` is the
-    network kind (for :func:`insertion_period`).
+    network kind (for :func:`insertion_period`). ``region`` (xmin, ymin, xmax, ymax m; None:
+    the whole network) keeps every trip's start and end inside that box
+    (:func:`write_region_weights`) and sizes the insertion rates for it.
     """
     workdir = Path(workdir)
     vtypes = workdir / "vtypes.add.xml"
@@ -205,7 +236,7 @@ def make_trips(
                 "--trip-attributes",
                 'type="motor" departLane="best" departSpeed="max"',
                 "--period",
-                *_periods(insertion_period(netmap, n_motor, mean_speed, kind)),
+                *_periods(insertion_period(netmap, n_motor, mean_speed, kind, region)),
             ],
             motor,
         )
@@ -233,7 +264,7 @@ def make_trips(
                     "--trip-attributes",
                     'type="bicycle" departLane="best" departSpeed="max"',
                     "--period",
-                    *_periods(insertion_period(netmap, n_bike, 5.0 / 0.45 * 0.8, kind)),
+                    *_periods(insertion_period(netmap, n_bike, 5.0 / 0.45 * 0.8, kind, region)),
                 ],
                 bikes,
             )
@@ -266,6 +297,15 @@ def make_trips(
                 peds,
             )
         )
+    if region is not None:  # trips keep to the region: weights per class replace the defaults
+        classes = {"motor.": "passenger", "bicycle.": "bicycle", "pedestrian.": "pedestrian"}
+        kept = []
+        for what, args, out in jobs:
+            vclass = next(c for name, c in classes.items() if out.name.startswith(name))
+            prefix = out.with_name(out.name.split(".")[0] + ".weights")
+            if write_region_weights(netmap, region, vclass, prefix):
+                kept.append((what, [*args, "--weights-prefix", prefix], out))
+        jobs = kept
     # each run needs its own duarouter output (the default routes.rou.xml would be shared)
     procs = [
         (

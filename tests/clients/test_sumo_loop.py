@@ -182,9 +182,9 @@ def test_closed_loop_episode_through_the_service(handset_service: str, tmp_path:
         value = ep[key]
         if key == "first_collision_s" and value is None:
             continue
-        if isinstance(value, dict):
+        if key in ("statuses", "fallback_reasons"):
             assert all(isinstance(v, int) for v in value.values()), key
-        elif isinstance(value, bool | str):
+        elif isinstance(value, bool | str | dict | list):
             continue
         else:
             assert isinstance(value, int | float) and math.isfinite(value), key
@@ -199,7 +199,10 @@ def test_checks_catch_a_blind_driver() -> None:
     """A driver blind to lights and traffic (8 m/s along the route) runs red lights and hits
     the queue in front of it: the checks must see both, and SUMO's own driver neither."""
     blind, sumo = sl.run_episodes(
-        [sl.EpisodeConfig(seed=9, driver="blind"), sl.EpisodeConfig(seed=9, driver="sumo")]
+        [
+            sl.EpisodeConfig(seed=29, driver="blind", duration_s=20.0),
+            sl.EpisodeConfig(seed=29, driver="sumo", duration_s=20.0),
+        ]
     )
     assert "error" not in blind and "error" not in sumo
     assert blind["ego_id"] == sumo["ego_id"]
