@@ -249,7 +249,7 @@ def _ns(args: argparse.Namespace, kind: str, driver: str, **kw: Any) -> argparse
         "samples": args.samples,
         "warmup": args.warmup,
         "radius": 60.0,
-        "workdir": None,
+        "workdir": args.workdir,
         "lag": False,
         "draw_failures": None,
     }
@@ -260,8 +260,11 @@ def _ns(args: argparse.Namespace, kind: str, driver: str, **kw: Any) -> argparse
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.quick:
-        args.episodes = QUICK_EPISODES
+        args.episodes, args.spare = QUICK_EPISODES, min(args.spare, 2)
     t0 = time.perf_counter()
+    # every world (network and trips) is built once, by SUMO's driver, and reused by the others
+    cache = tempfile.TemporaryDirectory(prefix="closed-loop-worlds-")
+    args.workdir = cache.name
 
     def show(r: dict[str, Any]) -> None:
         print(sl.episode_line(r), flush=True)
@@ -325,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
             for svc in services.values():
                 svc.stop(STOP_TIMEOUT_S)
 
+    cache.cleanup()
     for block in kinds.values():  # rows in a fixed order: learned exact, lag, hand-set ...
         for name in MODELS:
             for est in ESTIMATIONS:

@@ -49,6 +49,8 @@ from riskmap.sim.simulate import (
 )
 from riskmap.types import NDArrayF64
 
+STUCK_STEPS = round(STUCK_S / DT)  # steps of a stretch that is not yet "stuck"
+
 
 class _CheckMixin:
     """Checks of :class:`clients.closed_loop.episode._Episode`."""
@@ -124,11 +126,13 @@ class _CheckMixin:
                 code = self._movement_state(self.signals[int(g)])
                 r.stop_lines_crossed += 1
                 name = ("red", "yellow", "green", "unknown")[code]
-                r.light_events.append([round(t, 3), self.signals[int(g)].lane_id, name])
+                speed = round(float(np.hypot(after[3], after[4])), 2)
+                r.light_events.append([round(t, 3), self.signals[int(g)].lane_id, name, speed])
                 if code == RED:
                     r.red_light_violations += 1
                     lane = self.signals[int(g)].lane_id
-                    events.append(("red-light", f"crossed the red stop line of {lane}", ()))
+                    what = f"crossed the red stop line of {lane} at {speed:.1f} m/s"
+                    events.append(("red-light", what, ()))
                 elif code == YELLOW:
                     r.yellow_crossings += 1
 
@@ -238,12 +242,13 @@ class _CheckMixin:
         path has just grown past STUCK_S."""
         r = self.result
         if speed < STANDSTILL_MPS and self._path_free(after):
-            if self.stuck_run == 0.0:
+            if self.stuck_steps == 0:
                 self.stuck_start = (round(t - DT, 3), float(after[0]), float(after[1]))
-            self.stuck_run += DT
+            self.stuck_steps += 1
+            run = self.stuck_steps * DT
             r.standstill_free_s = round(r.standstill_free_s + DT, 3)
-            r.stuck_longest_s = round(max(r.stuck_longest_s, self.stuck_run), 3)
-            crossed = self.stuck_run > STUCK_S >= self.stuck_run - DT + 1e-9
+            r.stuck_longest_s = round(max(r.stuck_longest_s, run), 3)
+            crossed = self.stuck_steps == STUCK_STEPS + 1
             r.stuck = r.stuck or crossed
             return crossed
         self._end_stretch()
@@ -251,12 +256,11 @@ class _CheckMixin:
 
     def _end_stretch(self) -> None:
         """Close the current stretch (an event where it was longer than STUCK_S)."""
-        if self.stuck_run > STUCK_S:
+        if self.stuck_steps > STUCK_STEPS:
             t0, x, y = self.stuck_start
-            self.result.stuck_events.append(
-                [t0, round(self.stuck_run, 3), round(x, 2), round(y, 2)]
-            )
-        self.stuck_run = 0.0
+            run = round(self.stuck_steps * DT, 3)
+            self.result.stuck_events.append([t0, run, round(x, 2), round(y, 2)])
+        self.stuck_steps = 0
 
 
 def corridor_boxes(chain: Any, s0: float, s1: float, width: float, step: float = 2.5):

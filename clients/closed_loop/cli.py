@@ -117,7 +117,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also run SUMO's own driver on the same episodes and report progress against it",
     )
-    p.add_argument("--workdir", default=None, help="keep each episode's SUMO files here")
+    p.add_argument(
+        "--workdir",
+        default=None,
+        help="build each world (network, trips) once here and reuse it (e.g. with --reference)",
+    )
     p.add_argument("--json", metavar="OUT", help="write every episode and the summary ('-')")
     p.add_argument("-v", "--verbose", action="store_true", help="print failed plans")
 

@@ -8,7 +8,7 @@ from typing import Any
 from riskmap.sim.kinds import KINDS
 
 DEFAULT_URL = "http://127.0.0.1:8000"
-DRIVERS: tuple[str, ...] = ("service", "sumo", "blind")
+DRIVERS: tuple[str, ...] = ("service", "sumo", "blind", "halt")
 BLIND_SPEED = 8.0  # m/s: the "blind" driver's constant speed along the lane chain
 DT = 0.1  # s, the simulation step and the planning period
 HISTORY = 16  # frames of history in a request (1.5 s)
@@ -40,6 +40,7 @@ EPISODE_KEYS: tuple[str, ...] = (
     "seed",
     "kind",
     "world",
+    "model",
     "driver",
     "estimation",
     "ego_id",
@@ -108,7 +109,8 @@ class EpisodeConfig:
         kind: the scenario kind (:data:`riskmap.sim.kinds.KINDS`).
         driver: ``"service"`` (plans from ``url``), ``"sumo"`` (SUMO's own driver) or
             ``"blind"`` (a check of the checks: the ego follows its lane chain at a constant
-            8 m/s, blind to lights and traffic).
+            8 m/s, blind to lights and traffic) or ``"halt"`` (a check of the standstill
+            metric: the ego brakes to a standstill and stays).
         duration_s: controlled time; ``round(duration_s / 0.1)`` steps.
         speed_from_positions, position_noise_m, speed_noise_mps: what the planner is told about
             the ego (:class:`clients.closed_loop.estimation.Estimation`); the executed motion
@@ -120,7 +122,9 @@ class EpisodeConfig:
         warmup_s: SUMO traffic before the ego is chosen.
         radius_m: agents, lanes, crosswalks, lights and obstacles within this of the ego go into
             each request.
-        workdir: keep the SUMO files under ``workdir/seed-<seed>`` (a temporary folder if None).
+        workdir: build each world (network and trips) once into ``workdir/<kind>-<seed>-<end>/``
+            and reuse it for every later episode of the same kind, seed and length (None: a
+            temporary folder per episode).
     """
 
     seed: int
@@ -177,7 +181,8 @@ class EpisodeResult:
     Attributes:
         seed, kind, driver, ego_id, ego_type: the episode, its scenario kind, who drove, the ego
             vehicle and its vType; ``world`` names the network (``generated/grid``,
-            ``city/ingolstadt``, ...), ``estimation`` what the planner was told (see
+            ``city/ingolstadt``, ...), ``model`` the service's model (its first answer's
+            ``model.name``), ``estimation`` what the planner was told (see
             :class:`EpisodeConfig`).
         steps, steps_planned: 0.1 s steps run and asked for; ``ran_all_steps`` when equal.
         ego_arrived: the ego reached the end of its route and SUMO removed it (the episode ended);
@@ -192,7 +197,7 @@ class EpisodeResult:
         red_light_violations: stop lines the ego's front crossed while its movement had red.
         yellow_crossings: the same on yellow (not a violation).
         stop_lines_crossed: signalled stop lines crossed in all.
-        light_events: ``[t, lane id, state]`` of every crossing.
+        light_events: ``[t, lane id, state, speed m/s]`` of every crossing.
         progress_m: distance along the route's lane chain made good (while within 6.5 m of it).
         goal_m: distance along the lane chain from the start to the route's end.
         route_completion: ``min(progress_m / goal_m, 1)``; ``route_completed`` when it is 1.
@@ -228,6 +233,7 @@ class EpisodeResult:
     driver: str
     kind: str = "generated"
     world: str = ""
+    model: str = ""
     estimation: dict[str, Any] = field(default_factory=dict)
     ego_id: str = ""
     ego_type: str = ""

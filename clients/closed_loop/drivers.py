@@ -73,6 +73,16 @@ class BlindDriver(SumoDriver):
         return Order(np.array([DT, a[0], a[1], yaw, BLIND_SPEED, 0.0]))
 
 
+class HaltDriver(SumoDriver):
+    """A check of the standstill metric: brakes at FALLBACK_DECEL m/s^2 along its heading to a
+    standstill wherever it is and stays there."""
+
+    name = "halt"
+
+    def row(self, ep: Any, step: int) -> Order | None:
+        return Order(fallback_row(ep.ego_hist[-1]))
+
+
 def fallback_row(state: NDArrayF64, decel: float = FALLBACK_DECEL) -> NDArrayF64:
     """A ``decel`` m/s^2 stop along the heading from box state ``state`` [x, y, yaw, vx, vy]:
     the trajectory row 0.1 s on."""
@@ -128,6 +138,8 @@ class ServiceDriver:
         if total is not None:
             self.timing["server"].append(float(total))
         statuses[res.status] = statuses.get(res.status, 0) + 1
+        if not result.model:
+            result.model = str(res.model.name)
         if res.status == "fallback":
             for w in res.warnings or ["(no warning)"]:
                 key = re.sub(r"[0-9]+(\.[0-9]+)?", "#", str(w))[:160]
@@ -159,7 +171,7 @@ def make_driver(cfg: EpisodeConfig, verbose: bool = False) -> Driver:
     """The driver ``cfg.driver`` names."""
     if cfg.driver == "service":
         return ServiceDriver(cfg, verbose)
-    return BlindDriver() if cfg.driver == "blind" else SumoDriver()
+    return {"blind": BlindDriver, "halt": HaltDriver}.get(cfg.driver, SumoDriver)()
 
 
 def command(ep: Any, order: Order) -> tuple[NDArrayF64, float]:

@@ -7,6 +7,8 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +31,7 @@ from clients.closed_loop.route import _polygon_box
 from clients.closed_loop.world import _WorldMixin
 from riskmap.scene import SceneError
 from riskmap.sim._tools import SimError
+from riskmap.types import NDArrayF64
 
 
 # ---------------------------------------------------------------------------------------------
@@ -37,9 +40,12 @@ from riskmap.sim._tools import SimError
 class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
     """Set-up, loop and checks of one episode (libsumo: one per process)."""
 
-    def __init__(self, cfg: EpisodeConfig, workdir: Path) -> None:
+    def __init__(self, cfg: EpisodeConfig, workdir: Path, cache: Path | None = None) -> None:
+        """``workdir``: this run's scratch folder; ``cache``: where worlds are kept and shared
+        between episodes (None: built in ``workdir``)."""
         self.cfg = cfg
         self.work = workdir
+        self.cache = cache
         self.result = EpisodeResult(
             seed=cfg.seed, driver=cfg.driver, kind=cfg.kind, estimation=cfg.estimation
         )
@@ -54,16 +60,8 @@ class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
             self.result.setup_s = time.perf_counter() - t_start
             self.pairs: set[tuple[str, str]] = set()
             self.parked_obs = [(ob.id, _polygon_box(ob.polygon)) for ob in self.parked_boxes]
-            self.estimator = EgoEstimator(
-                Estimation(
-                    self.cfg.speed_from_positions,
-                    self.cfg.position_noise_m,
-                    self.cfg.speed_noise_mps,
-                ),
-                self.cfg.seed,
-                self.ego_hist,
-            )
-            self.stuck_run = 0.0
+            self._start_estimator()
+            self.stuck_steps = 0
             self.failures = FailureDrawer(self.cfg, self.result.world)
             self._loop(make_driver(self.cfg, verbose))
         finally:
@@ -75,7 +73,7 @@ class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
     def _loop(self, driver: Driver) -> None:
         """Every 0.1 s: the driver's row (or SUMO's own driving), one SUMO step, the checks."""
         ls, r = self.ls, self.result
-        t0 = ls.simulation.getTime()
+        t0 = self.t0 = ls.simulation.getTime()
         try:
             for step in range(r.steps_planned):
                 t = ls.simulation.getTime() - t0
@@ -83,8 +81,10 @@ class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
                 order = driver.row(self, step)
                 if order is not None:
                     self.commanded, self.commanded_speed = command(self, order)
-                if self.failures.active:
-                    self._snapshot(t, driver, step)
+                if self.failures.active and driver.request is not None:
+                    plan = driver.plan if driver.plan is not None else np.zeros((0, 6))
+                    truth = ego_box(before, self.ego_size)
+                    self.failures.keep(Snapshot(t, driver.request, plan, truth))
                 ls.simulationStep()
                 self._record()
                 now = self._ego_now()
@@ -93,17 +93,16 @@ class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
                     r.ego_lost = not r.ego_arrived
                     break
                 after, speed = now
-                self.ego_hist = np.concatenate([self.ego_hist[1:], after[None]])
-                self.ego_valid = np.concatenate([self.ego_valid[1:], [True]])
-                self.estimator.push(after)
+                self._advance(after)
                 self.speeds.append(speed)
                 r.steps = step + 1
                 t_after = ls.simulation.getTime() - t0
                 events = self._check(t_after, before, after)
                 if self._standstill(t_after, after, speed):
                     events.append(("stuck", f"{STUCK_S:.0f} s at standstill, path free", ()))
+                present = partial(self._now, step)
                 for failure, what, ids in events:
-                    path = self.failures.draw(failure, t_after, what, ids)
+                    path = self.failures.draw(failure, t_after, what, ids, present)
                     if path:
                         r.failure_drawings.append(path)
         finally:
@@ -118,22 +117,33 @@ class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
         r.mean_speed_mps = float(sp.mean())
         r.mean_abs_jerk, r.p95_abs_jerk, r.max_abs_jerk = jerk_stats(sp)
 
-    def _snapshot(self, t: float, driver: Driver, step: int) -> None:
-        """Keep this step's decision for the failure drawings (a request is built for drivers
-        that do not plan)."""
-        request = driver.request if driver.request is not None else self.request(step)
-        plan = driver.plan if driver.request is not None else None
-        self.failures.keep(Snapshot(t, request, plan, ego_box(self.ego_hist[-1], self.ego_size)))
+    def _start_estimator(self) -> None:
+        est = Estimation(
+            self.cfg.speed_from_positions, self.cfg.position_noise_m, self.cfg.speed_noise_mps
+        )
+        self.estimator = EgoEstimator(est, self.cfg.seed, self.ego_hist)
+
+    def _advance(self, after: NDArrayF64) -> None:
+        """The ego's history (true and reported) moves on by one step to box state ``after``."""
+        self.ego_hist = np.concatenate([self.ego_hist[1:], after[None]])
+        self.ego_valid = np.concatenate([self.ego_valid[1:], [True]])
+        self.estimator.push(after)
+
+    def _now(self, step: int) -> Snapshot:
+        """A snapshot of the present (after the step) for drivers that send no requests."""
+        t = self.ls.simulation.getTime() - self.t0
+        return Snapshot(t, self.request(step + 1), None, ego_box(self.ego_hist[-1], self.ego_size))
 
 
 def run_episode(cfg: EpisodeConfig, verbose: bool = False) -> dict[str, Any]:
     """Run one episode in this process (libsumo: once per process) and return its metrics
     dict (:data:`EPISODE_KEYS`), or ``{"seed", "driver", "error"}`` where it could not start."""
     with tempfile.TemporaryDirectory(prefix=f"sumo-loop-{cfg.seed}-") as tmp:
-        work = Path(cfg.workdir) / f"seed-{cfg.seed:05d}" if cfg.workdir else Path(tmp)
-        work.mkdir(parents=True, exist_ok=True)
+        cache = Path(cfg.workdir) if cfg.workdir else None
+        if cache is not None:
+            cache.mkdir(parents=True, exist_ok=True)
         try:
-            return _Episode(cfg, work).run(verbose).as_dict()
+            return _Episode(cfg, Path(tmp), cache).run(verbose).as_dict()
         except (SimError, SceneError, EpisodeSetupError) as exc:
             return {
                 "seed": cfg.seed,
@@ -141,6 +151,34 @@ def run_episode(cfg: EpisodeConfig, verbose: bool = False) -> dict[str, Any]:
                 "driver": cfg.driver,
                 "error": f"{type(exc).__name__}: {exc}",
             }
+
+
+def request_trace(cfg: EpisodeConfig, steps: int) -> list[dict[str, Any]]:
+    """What the planner would be told over the first ``steps`` steps of ``cfg``'s episode, with
+    the ego left to SUMO's own driver: per step ``{"request": plan-v1 document, "truth": the
+    ego's true box state [x, y, yaw, vx, vy]}`` (the estimation options of ``cfg`` applied).
+    No service is needed (a check of the request building, or a request to replay offline);
+    one libsumo simulation, so call it in a fresh process (as :func:`run_episodes` does)."""
+    out: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix=f"sumo-trace-{cfg.seed}-") as tmp:
+        cache = Path(cfg.workdir) if cfg.workdir else None
+        ep = _Episode(replace(cfg, driver="sumo", draw_failures=None), Path(tmp), cache)
+        ep.started = False
+        try:
+            ep._setup()
+            ep._start_estimator()
+            for step in range(steps):
+                out.append({"request": ep.request(step), "truth": ep.ego_hist[-1].tolist()})
+                ep.ls.simulationStep()
+                ep._record()
+                now = ep._ego_now()
+                if now is None:
+                    break
+                ep._advance(now[0])
+        finally:
+            if ep.started:
+                ep.ls.close()
+    return out
 
 
 def run_episodes(

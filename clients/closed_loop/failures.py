@@ -1,8 +1,9 @@
 """Drawing each failed episode's failure: the moment before it, as the planner saw it.
 
-With ``draw_failures`` set, every step keeps a :class:`Snapshot` (the request sent, or for
-SUMO's and the blind driver one built for the drawing, the plan that answered it, the ego's
-true box) of the last ``KEEP`` steps. The first failure of each kind in an episode (``collision``,
+With ``draw_failures`` set, every step of the service driver keeps a :class:`Snapshot` (the
+request sent, the plan that answered it, the ego's true box) of the last ``KEEP`` steps; SUMO's
+and the blind driver send no requests, and their failures are drawn at the moment itself (one
+request built for the drawing). The first failure of each kind in an episode (``collision``,
 ``red-light``, ``stuck``) is drawn by :func:`clients.plot.draw_plans` into
 ``<folder>/<kind>-<seed>-<driver>-<exact|lag>-<failure>.png`` with two panels: the last decision
 before the failure (the step whose executed row led into it; for ``stuck`` the step at which the
@@ -13,6 +14,7 @@ failed (the partner, the stop line and its state) and the command that reruns th
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -70,23 +72,36 @@ class FailureDrawer:
             self.snapshots.append(snapshot)
 
     def draw(
-        self, failure: str, t: float, what: str, highlight: tuple[str, ...] = ()
+        self,
+        failure: str,
+        t: float,
+        what: str,
+        highlight: tuple[str, ...] = (),
+        present: Callable[[], Snapshot] | None = None,
     ) -> str | None:
         """Draw the first ``failure`` of the episode (at ``t`` s; ``what`` says more); returns
-        the PNG's path (None: not drawing, already drawn, or nothing kept)."""
-        if self.folder is None or failure in self.drawn or not self.snapshots:
+        the PNG's path (None: not drawing or already drawn). Where no snapshot was kept (a
+        driver that sends no requests), ``present()`` gives the one drawn: the moment itself."""
+        if self.folder is None or failure in self.drawn:
             return None
         from clients.plot import PlanPanel, draw_plans
 
+        if self.snapshots:
+            last = self.snapshots[-1]
+            earlier = [s for s in self.snapshots if s.t <= last.t - 1.0 + 0.5 * DT]
+            chosen = ([earlier[-1]] if earlier else []) + [last]
+        elif present is not None:
+            chosen = [present()]
+        else:
+            return None
         self.drawn.add(failure)
-        last = self.snapshots[-1]
-        earlier = [s for s in self.snapshots if s.t <= last.t - 1.0 + 0.5 * DT]
-        chosen = ([earlier[-1]] if earlier else []) + [last]
         panels = [
             PlanPanel(
                 s.request,
                 s.plan,
-                f"t = {s.t:.1f} s: the request sent and its plan",
+                f"t = {s.t:.1f} s: the request sent and its plan"
+                if s.plan is not None
+                else f"t = {s.t:.1f} s: the scene (this driver sends no requests)",
                 highlight,
                 s.truth if self.cfg.lagged else None,
             )

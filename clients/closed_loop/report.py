@@ -175,8 +175,11 @@ def episode_line(r: dict[str, Any]) -> str:
     red = f" RED x{r['red_light_violations']}" if r["red_light_violations"] else ""
     stuck = f" STUCK {r['stuck_longest_s']:.0f} s" if r.get("stuck") else ""
     turns = "/".join(t[0] for t in r.get("route_turns") or []) or "-"
+    est = r.get("estimation") or {}
+    lag = any(est.values()) if est else False
+    who = r["driver"] if not r.get("model") else str(r["model"]).split("+")[0][:15]
     return (
-        f"{r.get('kind', 'generated'):<9} seed {r['seed']:>5} {r['driver']:<7} "
+        f"{r.get('kind', 'generated'):<9} seed {r['seed']:>5} {who:<15} {'lag' if lag else '':<3} "
         f"ego {r['ego_id']:<6} route {r.get('route_m', 0.0):4.0f} m {turns:<6} "
         f"steps {r['steps']:>4}/"
         f"{r['steps_planned']} progress {r['progress_m']:6.1f} m of {r['goal_m']:6.1f} "

@@ -3,13 +3,18 @@ route."""
 
 from __future__ import annotations
 
-from dataclasses import replace
+import json
+import os
+import shutil
+from dataclasses import asdict, replace
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
 from clients.closed_loop.config import (
     BUFFER,
+    DEFAULT_DURATION_S,
     DT,
     EGO_CANDIDATES,
     EGO_ENOUGH,
@@ -35,8 +40,8 @@ from clients.closed_loop.tracker import Tracker
 from riskmap.extract import _project
 from riskmap.scene import Lane, StaticObstacle
 from riskmap.sim._tools import import_libsumo
-from riskmap.sim.kinds import build_world
-from riskmap.sim.netmap import NetMap, SignalGroup
+from riskmap.sim.kinds import World, build_world
+from riskmap.sim.netmap import NetMap, SignalGroup, read_net_map
 from riskmap.sim.simulate import (
     PEDESTRIAN,
     VCLASS_TYPE,
@@ -46,7 +51,7 @@ from riskmap.sim.simulate import (
     _sumo_args,
     add_parked,
 )
-from riskmap.sim.traffic import choose_parking, make_trips
+from riskmap.sim.traffic import TrafficMix, choose_parking, make_trips
 
 PARKED_NEAR_M = 3.0  # m: a parked car this close to the lane chain is on the route
 
@@ -57,27 +62,16 @@ class _WorldMixin:
     # -- set-up ---------------------------------------------------------------------------
     def _setup(self) -> None:
         cfg, seed = self.cfg, self.cfg.seed
-        world = self.world = build_world(cfg.kind, seed, self.work)
+        # the traffic covers at least the default length, so that a shorter episode is the
+        # beginning of the default one (same world, ego and route)
+        run_s = max(cfg.duration_s, DEFAULT_DURATION_S)
+        self.sim_cfg = SimConfig(warmup_s=cfg.warmup_s, duration_s=run_s + SELECT_WINDOW_S + 5.0)
+        end_s = self.sim_cfg.warmup_s + self.sim_cfg.duration_s
+        world, vtypes, routes = prepare_world(cfg.kind, seed, end_s, self.cache, self.work)
+        self.world = world
         self.result.world = world.name
         self.netmap: NetMap = world.netmap
-        self.sim_cfg = SimConfig(
-            traffic=world.traffic,
-            warmup_s=cfg.warmup_s,
-            duration_s=cfg.duration_s + SELECT_WINDOW_S + 5.0,
-            parked=world.parked,
-        )
-        vtypes, routes = make_trips(
-            world.net,
-            self.netmap,
-            self.work,
-            seed,
-            self.sim_cfg.warmup_s + self.sim_cfg.duration_s,
-            self.sim_cfg.traffic,
-            self.sim_cfg.car_follow_model,
-            pedestrians=world.pedestrians,
-            kind=world.trip_kind,
-            region=world.region,
-        )
+        self.sim_cfg = replace(self.sim_cfg, traffic=world.traffic, parked=world.parked)
         rng = np.random.default_rng([int(seed), PARK_SEED_TAG])
         parking = choose_parking(
             _parking_in(self.netmap, world.region), world.parked, rng, world.parking_min_m
@@ -294,6 +288,86 @@ class _WorldMixin:
         if self.cfg.driver != "sumo":
             ls.vehicle.setSpeedMode(ego, 0)
             ls.vehicle.setLaneChangeMode(ego, 0)
+
+
+def _build(kind: str, seed: int, end_s: float, folder: Path) -> tuple[World, Path, list[Path]]:
+    """The world of episode ``seed`` of ``kind`` and its trips for ``[0, end_s]`` s, in
+    ``folder``: (world, vType file, route files)."""
+    world = build_world(kind, seed, folder)
+    vtypes, routes = make_trips(
+        world.net,
+        world.netmap,
+        folder,
+        seed,
+        end_s,
+        world.traffic,
+        SimConfig().car_follow_model,
+        pedestrians=world.pedestrians,
+        kind=world.trip_kind,
+        region=world.region,
+    )
+    return world, vtypes, routes
+
+
+def prepare_world(
+    kind: str, seed: int, end_s: float, cache: Path | None, scratch: Path
+) -> tuple[World, Path, list[Path]]:
+    """The world and trips of an episode (see :func:`_build`): built in ``scratch``, or with a
+    ``cache`` folder built once into ``cache/<kind>-<seed>-<end>/`` and read from there by every
+    later episode of the same kind, seed and length (the drivers of a matrix). A folder is
+    built under a temporary name and renamed when complete, so that episodes running at once
+    never read half a world."""
+    if cache is None:
+        return _build(kind, seed, end_s, scratch)
+    key = f"{kind}-{int(seed):05d}-{end_s:g}"
+    final = Path(cache) / key
+    stamp = final / "world.json"
+    if not stamp.exists():
+        tmp = Path(cache) / f".{key}.{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        world, vtypes, routes = _build(kind, seed, end_s, tmp)
+
+        def rel(path: Path) -> str:
+            path = Path(path)
+            return path.name if path.parent == tmp else str(path)
+
+        doc = {
+            "kind": world.kind,
+            "name": world.name,
+            "net": rel(world.net),
+            "region": world.region,
+            "traffic": asdict(world.traffic),
+            "parked": world.parked,
+            "parking_min_m": world.parking_min_m,
+            "pedestrians": world.pedestrians,
+            "trip_kind": world.trip_kind,
+            "vtypes": rel(vtypes),
+            "routes": [rel(r) for r in routes],
+        }
+        (tmp / "world.json").write_text(json.dumps(doc, indent=1))
+        try:
+            os.rename(tmp, final)
+        except OSError:  # built meanwhile by another episode: use that one
+            shutil.rmtree(tmp, ignore_errors=True)
+    doc = json.loads(stamp.read_text())
+
+    def path(name: str) -> Path:
+        return final / name if "/" not in name else Path(name)
+
+    net = path(doc["net"])
+    world = World(
+        doc["kind"],
+        doc["name"],
+        net,
+        read_net_map(net),
+        tuple(doc["region"]) if doc["region"] is not None else None,
+        TrafficMix(**doc["traffic"]),
+        int(doc["parked"]),
+        float(doc["parking_min_m"]),
+        bool(doc["pedestrians"]),
+        doc["trip_kind"],
+    )
+    return world, path(doc["vtypes"]), [path(r) for r in doc["routes"]]
 
 
 def _parking_in(netmap: NetMap, region: tuple[float, float, float, float] | None) -> NetMap:

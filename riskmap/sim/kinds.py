@@ -54,7 +54,7 @@ largest network (2.6 x 3.3 km of Berlin's south-east with 20 signalised junction
 drawn anew each time), the rest on three smaller ones with one or two signalised junctions."""
 CITY_REGION_M = 900.0  # m, the side of the box that a city episode's traffic keeps to
 VEHICLES_PER_LANE_KM = 5.0
-VEHICLE_RANGE = (20, 180)
+VEHICLE_RANGE = (20, 120)
 PARKING_EDGES_PER_CAR = 6
 PARKED_RANGE = (3, 12)
 SEED_TAG = 0x6B696E64  # "kind"

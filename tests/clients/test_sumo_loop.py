@@ -195,13 +195,15 @@ def test_closed_loop_episode_through_the_service(handset_service: str, tmp_path:
 
 
 @pytest.mark.skipif(bool(SUMO_MISSING), reason=f"SUMO is not importable: {SUMO_MISSING}")
-def test_checks_catch_a_blind_driver() -> None:
+def test_checks_catch_a_blind_driver(tmp_path: Path) -> None:
     """A driver blind to lights and traffic (8 m/s along the route) runs red lights and hits
-    the queue in front of it: the checks must see both, and SUMO's own driver neither."""
+    the queue in front of it: the checks must see both, and draw them, and SUMO's own driver
+    neither."""
+    draw = str(tmp_path / "failures")
     blind, sumo = sl.run_episodes(
         [
-            sl.EpisodeConfig(seed=29, driver="blind", duration_s=20.0),
-            sl.EpisodeConfig(seed=29, driver="sumo", duration_s=20.0),
+            sl.EpisodeConfig(seed=79, driver="blind", duration_s=20.0, draw_failures=draw),
+            sl.EpisodeConfig(seed=79, driver="sumo", duration_s=20.0, draw_failures=draw),
         ]
     )
     assert "error" not in blind and "error" not in sumo
@@ -212,3 +214,10 @@ def test_checks_catch_a_blind_driver() -> None:
     assert math.isclose(blind["progress_m"], 8.0 * 20.0, rel_tol=0.02)
     assert sumo["red_light_violations"] == 0 and not sumo["collision"]
     assert sumo["steps"] == 200 and sumo["mean_abs_jerk"] > 0
+    drawn = sorted(Path(p).name for p in blind["failure_drawings"])
+    assert drawn == [
+        "generated-00079-blind-exact-collision.png",
+        "generated-00079-blind-exact-red-light.png",
+    ]
+    assert all(Path(p).read_bytes()[:4] == b"\x89PNG" for p in blind["failure_drawings"])
+    assert sumo["failure_drawings"] == []
