@@ -213,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--kinds", type=_kinds, default=list(KINDS), help="comma-separated (all)")
     ap.add_argument("--episodes", type=int, default=30, help="episodes per kind (30)")
     ap.add_argument("--quick", action="store_true", help=f"{QUICK_EPISODES} episodes per kind")
-    ap.add_argument("--spare", type=int, default=6, help="extra candidate seeds per kind (6)")
+    ap.add_argument("--spare", type=int, default=3, help="extra candidate seeds per kind (3)")
     ap.add_argument("--seed", type=int, default=0, help="first seed of each kind (0)")
     ap.add_argument("--duration", type=float, default=40.0, help="controlled seconds (40)")
     ap.add_argument("--samples", type=int, default=100, help="options.num_samples (100)")

@@ -126,9 +126,9 @@ def _draw_agents(
     ax: Any, fr: _Frame, request: Mapping[str, Any], highlight: Sequence[str] = ()
 ) -> tuple[list[NDArrayF64], NDArrayF64]:
     """Agents (boxes at their last row coloured by type, their history behind; ``highlight``
-    ids outlined in red) and the ego (purple, its history) of ``request`` onto ``ax``. Returns
-    the plot positions of the agents within AGENT_VIEW_M of the ego and the ego's history
-    (H, 2) in plot axes."""
+    ids outlined in light blue) and the ego (purple, its history) of ``request`` onto ``ax``.
+    Returns the plot positions of the agents within AGENT_VIEW_M of the ego and the ego's
+    history (H, 2) in plot axes."""
     from matplotlib.collections import LineCollection, PolyCollection
     from matplotlib.patches import Polygon
 
@@ -149,8 +149,8 @@ def _draw_agents(
         )
         colors.append(color)
         hit = str(agent.get("id")) in highlight
-        edges.append("red" if hit else "black")
-        widths.append(2.5 if hit else 0.5)
+        edges.append("deepskyblue" if hit else "black")
+        widths.append(3.0 if hit else 0.5)
         if np.hypot(*xy[-1]) <= AGENT_VIEW_M:
             near.append(xy[-1])
         if len(xy) > 1:
@@ -320,7 +320,7 @@ class PlanPanel:
         request: the plan-v1 request document (map frame).
         trajectory: the plan's rows (T, 6) ``[t, x, y, yaw, v, a]`` (map frame; None: none).
         subtitle: the panel's title.
-        highlight: agent ids to outline in red (e.g. what the ego hit).
+        highlight: agent ids to outline in light blue (e.g. what the ego hit).
         truth: the ego's true box ``[x, y, yaw, length, width]`` (m, rad; map frame) where the
             request's ego rows are an estimate (drawn as a dashed outline; None: not drawn).
     """
