@@ -59,7 +59,10 @@ TIMINGS_SCHEMA: dict[str, Any] = {
         "valid_samples": {"type": ["integer", "null"]},
         "requested_samples": {"type": ["integer", "null"]},
         "agents": {"type": "integer"},
-        "status": {"type": "string", "description": "ok, degraded, fallback or error"},
+        "status": {
+            "type": "string",
+            "description": "ok, degraded, fallback, error, or none (no plan was asked for)",
+        },
         "error": {"type": ["string", "null"]},
         "extra": {"type": "object", "description": "the caller's own figures (ms or counts)"},
     },
@@ -121,7 +124,9 @@ def timings_message(
     extra: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """``/plan/timings``: flat numbers (server stages in ms, the client's round trip, sample
-    counts) so that a Plot panel takes ``/plan/timings.planning`` and the like."""
+    counts) so that a Plot panel takes ``/plan/timings.planning`` and the like. ``status`` is
+    the answer's, ``error`` for a failed cycle, ``none`` where no plan was asked for (neither
+    an answer nor an error: the scene only, e.g. SUMO's own driver in the closed loop)."""
     timing = (response or {}).get("timing_ms") or {}
     samples = (response or {}).get("samples") or {}
     valid = samples.get("valid")
@@ -132,7 +137,9 @@ def timings_message(
         "valid_samples": None if valid is None else int(sum(bool(v) for v in valid)),
         "requested_samples": (request.get("options") or {}).get("num_samples"),
         "agents": len(request.get("agents") or []),
-        "status": (response or {}).get("status", "error"),
+        "status": response.get("status", "error")
+        if response is not None
+        else ("error" if error is not None else "none"),
         "error": None if error is None else f"{error.get('status')}: {error.get('detail')}",
         "extra": dict(extra or {}),
     }
@@ -235,7 +242,9 @@ class Recorder:
             response: the decoded answer (a ``PlanResult``, whose parsed arrays are used, or
                 its ``document``), or None where the cycle failed; then ``error`` (e.g.
                 ``{"status": 503, "detail": "..."}``) is recorded on ``/plan/response`` and
-                ``/plan/timings``.
+                ``/plan/timings``. Neither (None and no ``error``): a cycle that asked for no
+                plan, the scene only (``/plan/response`` ``{}``, ``/plan/timings.status``
+                ``none``).
             latency_ms: the client's round trip, ms.
             extra: the caller's own figures for ``/plan/timings.extra`` (e.g. a simulator step).
 

@@ -214,13 +214,15 @@ def draw_cycle(rec: Recording, k: int, path: str | Path, *, radius: float = 30.0
         ax.set_title(title, fontsize=10)
     timings, resp = msgs["/plan/timings"], msgs["/plan/response"]
     t_s = rec.messages["/tf"][k][0] / 1e9
-    fig.suptitle(
-        f"cycle {k} at scene t = {t_s:.1f} s: {resp.get('status')}, "
+    what = (
+        "the scene only (no plan was asked for)"
+        if timings.get("status") == "none"
+        else f"{resp.get('status')}, "
         f"{timings.get('valid_samples')} of {timings.get('samples')} samples valid, "
         f"{len(msgs['/scene/predictions'].entities)} agents predicted, "
-        f"server {timings.get('total') or 0:.0f} ms ({resp.get('model', {}).get('name')})",
-        fontsize=11,
+        f"server {timings.get('total') or 0:.0f} ms ({resp.get('model', {}).get('name')})"
     )
+    fig.suptitle(f"cycle {k} at scene t = {t_s:.1f} s: {what}", fontsize=11)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
