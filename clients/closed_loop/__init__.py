@@ -21,7 +21,9 @@ The modules, in the order an episode uses them:
 * :mod:`~clients.closed_loop.drivers`: the service, SUMO's own driver and two checks of the
   checks (``blind``, ``halt``) behind one protocol; how a plan's row is executed.
 * :mod:`~clients.closed_loop.checks`: collisions, red-light violations, progress, standstill
-  with a free path; :mod:`~clients.closed_loop.failures` draws each failure.
+  with a free path; :mod:`~clients.closed_loop.failures` draws each failure;
+  :mod:`~clients.closed_loop.recording` records every step for Foxglove (an MCAP file per
+  episode and/or the live view, through :class:`clients.recording.Recorder`).
 * :mod:`~clients.closed_loop.episode`: the per-step loop, one episode, many (a process pool).
 * :mod:`~clients.closed_loop.report` and :mod:`~clients.closed_loop.cli`: the aggregates, the
   table and the command line.
@@ -30,7 +32,7 @@ The modules, in the order an episode uses them:
 (``riskmap-client sumo ...`` or ``python -m clients.sumo_loop ...``)::
 
     riskmap-client sumo --url http://127.0.0.1:8000 --kind turns --episodes 5 --lag \
-        [--reference] [--draw-failures DIR] [--json OUT]
+        [--reference] [--draw-failures DIR] [--record DIR] [--live] [--json OUT]
     riskmap-client sumo --driver sumo --kind city --episodes 5    # SUMO's own driver
 
 Exit status: 0 done; 1 the service could not be reached (or every episode failed); 2 a usage

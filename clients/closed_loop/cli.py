@@ -13,6 +13,7 @@ from typing import Any
 
 from clients.closed_loop.config import (
     DEFAULT_DURATION_S,
+    DEFAULT_LIVE_PORT,
     DEFAULT_URL,
     DRIVERS,
     EpisodeConfig,
@@ -124,6 +125,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--json", metavar="OUT", help="write every episode and the summary ('-')")
     p.add_argument("-v", "--verbose", action="store_true", help="print failed plans")
+    rec = p.add_argument_group("recording (the 'recording' extra; docs/clients.md)")
+    rec.add_argument(
+        "--record",
+        metavar="DIR",
+        default=None,
+        help="write every step of each episode to DIR/<kind>-<seed>-<driver>-<exact|lag>.mcap "
+        "for Foxglove (the service is asked for return full and the predictions)",
+    )
+    rec.add_argument(
+        "--live",
+        action="store_true",
+        help="serve the steps to Foxglove live while the loop drives (one episode at a time)",
+    )
+    rec.add_argument("--live-host", default="127.0.0.1", help="live server address (127.0.0.1)")
+    rec.add_argument(
+        "--live-port",
+        type=int,
+        default=DEFAULT_LIVE_PORT,
+        help=f"live server port ({DEFAULT_LIVE_PORT})",
+    )
 
 
 def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
@@ -164,9 +185,33 @@ def configs_from_args(args: argparse.Namespace, driver: str | None = None) -> li
             warmup_s=args.warmup,
             radius_m=args.radius,
             workdir=args.workdir,
+            record=None if getattr(args, "record", None) is None else str(args.record),
+            live=getattr(args, "live", False),
+            live_host=getattr(args, "live_host", "127.0.0.1"),
+            live_port=getattr(args, "live_port", DEFAULT_LIVE_PORT),
         )
         for s in seeds
     ]
+
+
+def check_recording(args: argparse.Namespace) -> str | None:
+    """Why ``--record`` / ``--live`` cannot be done as asked (None: they can, or neither was
+    asked for); creates the ``--record`` folder."""
+    record, live = getattr(args, "record", None), getattr(args, "live", False)
+    if record is None and not live:
+        return None
+    if live and args.processes > 1:
+        return "--live serves one episode at a time: use --processes 1 (or --record alone)"
+    try:
+        import clients.recording  # noqa: F401
+    except ImportError as exc:
+        return f"--record and --live need the 'recording' extra: {exc}"
+    if record is not None:
+        try:
+            Path(record).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            return f"cannot record into {record}: {exc}"
+    return None
 
 
 def check_service(url: str, timeout: float = 30.0, api_key: str | None = None) -> dict[str, Any]:
@@ -199,6 +244,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"riskmap-client sumo: error: {exc}", file=sys.stderr)
         return 2
+    problem = check_recording(args)
+    if problem is not None:
+        print(f"riskmap-client sumo: error: {problem}", file=sys.stderr)
+        return 2
     text = sys.stderr if args.json == "-" else sys.stdout
     model: dict[str, Any] | None = None
     if args.driver == "service":
@@ -212,8 +261,23 @@ def run(args: argparse.Namespace) -> int:
         name = (model.get("model") or model).get("name", "?") if isinstance(model, dict) else "?"
         print(f"service {args.url}: model {name} ({model.get('kind', '?')})", file=text)
 
+    if getattr(args, "live", False):
+        print(
+            f"live: each episode at ws://{args.live_host}:{args.live_port} while it runs",
+            file=text,
+        )
+
     def show(r: dict[str, Any]) -> None:
         print(episode_line(r), file=text, flush=True)
+        if r.get("recording"):
+            ms = r.get("record_ms_p50")
+            per_step = "-" if ms is None else f"{ms:.1f}"
+            print(
+                f"  recorded {r['recorded_cycles']} steps to {r['recording']} (recorder p50 "
+                f"{per_step} ms per step)",
+                file=text,
+                flush=True,
+            )
 
     t0 = time.perf_counter()
     results = run_episodes(configs, args.processes, progress=show, verbose=args.verbose)

@@ -28,6 +28,7 @@ EGO_SEED_TAG = 0x65676F  # "ego"
 PARK_SEED_TAG = 0x7061726B  # "park", as riskmap.sim.simulate draws the parked cars
 NOISE_SEED_TAG = 0x6E6F6973  # "nois": the estimation noise
 DEFAULT_DURATION_S = 40.0
+DEFAULT_LIVE_PORT = 8765  # the Foxglove WebSocket port of --live (clients.recording's default)
 # standstill with a free path (clients.closed_loop.checks)
 STANDSTILL_MPS = 0.2  # m/s: slower is standing still
 STUCK_S = 10.0  # s: a longer stretch at standstill with a free path is "stuck"
@@ -125,6 +126,11 @@ class EpisodeConfig:
         workdir: build each world (network and trips) once into ``workdir/<kind>-<seed>-<end>/``
             and reuse it for every later episode of the same kind, seed and length (None: a
             temporary folder per episode).
+        record: a folder: every step is recorded for Foxglove into
+            ``record/<kind>-<seed>-<driver>-<exact|lag>.mcap``
+            (:mod:`clients.closed_loop.recording`; None: no file).
+        live, live_host, live_port: also serve the steps live over the Foxglove WebSocket
+            protocol (one server per episode, at ``live_host:live_port``).
     """
 
     seed: int
@@ -144,6 +150,10 @@ class EpisodeConfig:
     warmup_s: float = 60.0
     radius_m: float = 60.0
     workdir: str | None = None
+    record: str | None = None
+    live: bool = False
+    live_host: str = "127.0.0.1"
+    live_port: int = DEFAULT_LIVE_PORT
 
     def __post_init__(self) -> None:
         if self.driver not in DRIVERS:
@@ -159,6 +169,11 @@ class EpisodeConfig:
                 "position_noise_m and speed_noise_mps must be in [0, 5], got "
                 f"{self.position_noise_m}, {self.speed_noise_mps}"
             )
+
+    @property
+    def recording(self) -> bool:
+        """Whether the episode's steps are recorded (a file, the live view or both)."""
+        return self.record is not None or self.live
 
     @property
     def lagged(self) -> bool:
@@ -227,6 +242,8 @@ class EpisodeResult:
         statuses: counts of plan statuses (``ok``, ``degraded``, ``fallback``, ``error``);
             ``fallback_reasons`` counts the fallbacks' warnings (numbers replaced by ``#``).
         setup_s: network, traffic, warm-up and ego choice; ``wall_s`` the whole episode.
+        recording: the MCAP file written (``record``; None: none); ``recorded_cycles`` the
+            steps recorded (file or live view); ``record_ms_p50`` the recorder's time per step.
     """
 
     seed: int
@@ -286,6 +303,9 @@ class EpisodeResult:
     fallback_reasons: dict[str, int] = field(default_factory=dict)
     setup_s: float = 0.0
     wall_s: float = 0.0
+    recording: str | None = None
+    recorded_cycles: int = 0
+    record_ms_p50: float | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -8,13 +8,16 @@ import re
 import sys
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from clients.closed_loop.config import BLIND_SPEED, DT, FALLBACK_DECEL, EpisodeConfig
 from clients.closed_loop.route import yaw_to_compass
 from riskmap.types import NDArrayF64
+
+if TYPE_CHECKING:
+    from clients.results import PlanResult
 
 
 @dataclass(frozen=True)
@@ -34,6 +37,11 @@ class Driver(Protocol):
     name: str
     request: dict[str, Any] | None  # the request of the last row (None: none was built)
     plan: NDArrayF64 | None  # the trajectory (T, 6) that row came from (None: none)
+    # the last row's plan, for a recording (all None where the row asked for no plan):
+    answer: PlanResult | None  # the service's answer to ``request`` (None: none or it failed)
+    failure: dict[str, Any] | None  # ``{"status", "detail"}`` where the plan failed
+    latency_ms: float | None  # the client's round trip of ``answer``
+    build_ms: float | None  # building ``request`` from SUMO's state
 
     def row(self, ep: Any, step: int) -> Order | None:
         """What to execute this step (see :class:`Order`), or None where SUMO drives the ego
@@ -53,6 +61,10 @@ class SumoDriver:
     def __init__(self) -> None:
         self.request: dict[str, Any] | None = None
         self.plan: NDArrayF64 | None = None
+        self.answer: PlanResult | None = None
+        self.failure: dict[str, Any] | None = None
+        self.latency_ms: float | None = None
+        self.build_ms: float | None = None
 
     def row(self, ep: Any, step: int) -> Order | None:
         return None
@@ -95,7 +107,8 @@ def fallback_row(state: NDArrayF64, decel: float = FALLBACK_DECEL) -> NDArrayF64
 
 class ServiceDriver:
     """Plans from the service each step; a failed plan follows the previous plan one step
-    further, or brakes at FALLBACK_DECEL without one."""
+    further, or brakes at FALLBACK_DECEL without one. While the episode is recorded
+    (``cfg.recording``) every request asks for :data:`clients.recording.RECORD_OPTIONS`."""
 
     name = "service"
 
@@ -115,14 +128,25 @@ class ServiceDriver:
         self.request: dict[str, Any] | None = None
         self.plan: NDArrayF64 | None = None
         self.plan_age = 0
+        self.answer: PlanResult | None = None
+        self.failure: dict[str, Any] | None = None
+        self.latency_ms: float | None = None
+        self.build_ms: float | None = None
 
     def row(self, ep: Any, step: int) -> Order | None:
         from clients.results import PlanClientError
 
         t0 = time.perf_counter()
-        doc = self.request = ep.request(step)
+        doc = ep.request(step)
+        if self.cfg.recording:
+            from clients.recording import with_record_options
+
+            doc = with_record_options(doc)
+        self.request = doc
         t1 = time.perf_counter()
-        self.timing["build"].append((t1 - t0) * 1e3)
+        self.build_ms = (t1 - t0) * 1e3
+        self.timing["build"].append(self.build_ms)
+        self.answer = self.failure = self.latency_ms = None
         result = ep.result
         statuses = result.statuses
         try:
@@ -130,10 +154,13 @@ class ServiceDriver:
         except PlanClientError as exc:
             result.plan_errors += 1
             statuses["error"] = statuses.get("error", 0) + 1
+            self.failure = failure_record(exc)
             if self.verbose:
                 print(f"  seed {self.cfg.seed} step {step}: plan failed: {exc}", file=sys.stderr)
             return self._fallback(ep.ego_hist[-1])
-        self.timing["latency"].append((time.perf_counter() - t1) * 1e3)
+        self.latency_ms = (time.perf_counter() - t1) * 1e3
+        self.answer = res
+        self.timing["latency"].append(self.latency_ms)
         total = res.timing_ms.get("total")
         if total is not None:
             self.timing["server"].append(float(total))
@@ -165,6 +192,20 @@ class ServiceDriver:
         r.server_ms_p50 = percentile(timing["server"], 50)
         r.request_build_ms_p50 = percentile(timing["build"], 50)
         self.client.close()
+
+
+def failure_record(exc: Exception) -> dict[str, Any]:
+    """``{"status", "detail"}`` of a failed plan, as the replay records it: the HTTP status, or
+    ``timeout`` / ``invalid_response`` / ``connection``."""
+    from clients.results import PlanError, PlanResponseError, PlanTimeoutError
+
+    if isinstance(exc, PlanError):
+        return {"status": exc.status, "detail": exc.detail}
+    if isinstance(exc, PlanTimeoutError):
+        return {"status": "timeout", "detail": str(exc)}
+    if isinstance(exc, PlanResponseError):
+        return {"status": "invalid_response", "detail": str(exc)}
+    return {"status": "connection", "detail": str(exc)}
 
 
 def make_driver(cfg: EpisodeConfig, verbose: bool = False) -> Driver:

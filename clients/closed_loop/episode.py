@@ -10,7 +10,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,7 +24,7 @@ from clients.closed_loop.config import (
 )
 from clients.closed_loop.drivers import Driver, command, make_driver
 from clients.closed_loop.estimation import EgoEstimator, Estimation
-from clients.closed_loop.failures import FailureDrawer, Snapshot, ego_box
+from clients.closed_loop.failures import FailureDrawer, Snapshot, ego_box, rerun_command
 from clients.closed_loop.report import jerk_stats
 from clients.closed_loop.request import _RequestMixin
 from clients.closed_loop.route import _polygon_box
@@ -32,6 +32,9 @@ from clients.closed_loop.world import _WorldMixin
 from riskmap.scene import SceneError
 from riskmap.sim._tools import SimError
 from riskmap.types import NDArrayF64
+
+if TYPE_CHECKING:
+    from clients.closed_loop.recording import EpisodeRecorder
 
 
 # ---------------------------------------------------------------------------------------------
@@ -55,6 +58,7 @@ class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
         self.verbose = verbose
         t_start = time.perf_counter()
         self.started = False
+        self.recorder: EpisodeRecorder | None = None
         try:
             self._setup()
             self.result.setup_s = time.perf_counter() - t_start
@@ -63,10 +67,14 @@ class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
             self._start_estimator()
             self.stuck_steps = 0
             self.failures = FailureDrawer(self.cfg, self.result.world)
+            self.recorder = self._open_recorder()
             self._loop(make_driver(self.cfg, verbose))
         finally:
-            if self.started:
-                self.ls.close()
+            try:
+                self._close_recorder()
+            finally:
+                if self.started:
+                    self.ls.close()
         self.result.wall_s = time.perf_counter() - t_start
         return self.result
 
@@ -81,6 +89,8 @@ class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
                 order = driver.row(self, step)
                 if order is not None:
                     self.commanded, self.commanded_speed = command(self, order)
+                if self.recorder is not None:
+                    self.recorder.step(t, step, driver, self)
                 if self.failures.active and driver.request is not None:
                     plan = driver.plan if driver.plan is not None else np.zeros((0, 6))
                     truth = ego_box(before, self.ego_size)
@@ -116,6 +126,39 @@ class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
         sp = np.asarray(self.speeds)
         r.mean_speed_mps = float(sp.mean())
         r.mean_abs_jerk, r.p95_abs_jerk, r.max_abs_jerk = jerk_stats(sp)
+
+    def _open_recorder(self) -> EpisodeRecorder | None:
+        """The episode's recorder (``cfg.record`` / ``cfg.live``; None: not recording)."""
+        cfg, r = self.cfg, self.result
+        if not cfg.recording:
+            return None
+        from clients.closed_loop.recording import EpisodeRecorder
+
+        meta = {
+            "kind": cfg.kind,
+            "seed": cfg.seed,
+            "driver": cfg.driver,
+            "world": r.world,
+            "ego_id": r.ego_id,
+            "estimation": "lag" if cfg.lagged else "exact",
+            **cfg.estimation,
+            "duration_s": cfg.duration_s,
+            "sim_time_at_t0_s": self.ls.simulation.getTime(),
+            "url": cfg.url if cfg.driver == "service" else "",
+            "rerun": rerun_command(cfg),
+        }
+        return EpisodeRecorder(cfg, meta)
+
+    def _close_recorder(self) -> None:
+        """Finish the recording (if any) and note it in the result."""
+        rec, r = self.recorder, self.result
+        if rec is None:
+            return
+        rec.close()
+        r.recorded_cycles = rec.cycles
+        r.record_ms_p50 = rec.p50_ms()
+        if rec.path is not None:
+            r.recording = str(rec.path)
 
     def _start_estimator(self) -> None:
         est = Estimation(
@@ -162,7 +205,8 @@ def request_trace(cfg: EpisodeConfig, steps: int) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix=f"sumo-trace-{cfg.seed}-") as tmp:
         cache = Path(cfg.workdir) if cfg.workdir else None
-        ep = _Episode(replace(cfg, driver="sumo", draw_failures=None), Path(tmp), cache)
+        quiet = replace(cfg, driver="sumo", draw_failures=None, record=None, live=False)
+        ep = _Episode(quiet, Path(tmp), cache)
         ep.started = False
         try:
             ep._setup()
