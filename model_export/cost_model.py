@@ -8,8 +8,9 @@ lane, static obstacle, traffic light), ``w_col`` (B, 30), ``w_smooth`` (B, 2), `
 target speed ``v_bar`` (B, 30) from a shallow decoder. ``time_varying=False`` gives one value per
 channel broadcast over the 30 steps (the paper's "constant" rows); ``form="linear"`` is the LN
 ablation (``beta * d + lam``). At initialisation every head outputs the hand-set parameters
-(``riskmap.cost.default_params``) and ``v_bar`` = the current speed, so training starts from the
-hand-set planner.
+(``riskmap.cost.default_params``) and ``v_bar`` = :meth:`RiskHeads.speed_prior` (from the current
+speed towards what the road ahead allows; the current speed for heads of the old two state
+features), so training starts from the hand-set planner with a target speed that moves.
 
 :func:`torch_cost` is :func:`riskmap.cost.evaluate_cost` in torch, term for term (a parity test
 holds them within 1e-5 relative). :func:`imitation_losses` are the paper's terms: the demo's cost,
@@ -33,6 +34,11 @@ from riskmap.cost import EXP_CLAMP, default_params
 from riskmap.situation import HEAD_STATE_FEATURES, HEAD_STATE_SCALE, check_state_features
 
 STEPS = 30
+# the target-speed prior of the situation features (RiskHeads.speed_prior): how a driver pulls
+# away and slows down, m/s^2, and the gap left before a stop line or a lead, m
+PRIOR_ACCEL = 2.0
+PRIOR_DECEL = 3.0
+PRIOR_GAP_M = 2.0
 LOSS_TERMS = ("demo", "sel", "l2", "con", "v")
 
 
@@ -61,6 +67,13 @@ class HeadConfig:
     form: str = "risk"  # "risk" (beta * exp(lambda * d)) or "linear" (beta * d + lambda)
     # the ``state`` input: names of riskmap.situation.HEAD_STATE_FEATURES, "speed" first
     state_features: tuple[str, ...] = HEAD_STATE_FEATURES
+    # the least weight of the speed term: imitation of drivers who mostly keep their speed
+    # drove w_d to ~0, and a planner without it never pulls away (the smoothness term wins)
+    w_d_floor: float = 0.0
+    # False: v_bar is the situation's speed prior itself (RiskHeads.speed_prior), not a learnt
+    # residual of it (see docs/model.md: the demonstrations' speeds mix what a driver wants with
+    # yielding that the features do not show, and a target regressed on them stays put)
+    learn_v_bar: bool = True
 
     def __post_init__(self) -> None:
         if self.form not in ("risk", "linear"):
@@ -103,7 +116,7 @@ class RiskHeads(nn.Module):
             self.lam: lam_raw,
             self.w_col: [_inv_softplus(float(d.w_col))],
             self.w_smooth: [_inv_softplus(w) for w in d.w_smooth.tolist()],
-            self.w_d: [_inv_softplus(d.w_d)],
+            self.w_d: [_inv_softplus(max(d.w_d - cfg.w_d_floor, 1e-3))],
         }
         for layer, values in init.items():
             nn.init.zeros_(layer.weight)
@@ -139,9 +152,36 @@ class RiskHeads(nn.Module):
             "lam": lam.expand(B, 3, STEPS),
             "w_col": w_col.expand(B, STEPS),
             "w_smooth": functional.softplus(self.w_smooth(h)),
-            "w_d": functional.softplus(self.w_d(h))[:, 0],
-            "v_bar": functional.softplus(state[:, :1] + self.v_bar(h)),
+            "w_d": self.cfg.w_d_floor + functional.softplus(self.w_d(h))[:, 0],
+            "v_bar": functional.softplus(
+                self.speed_prior(state) + self.v_bar(h)
+                if self.cfg.learn_v_bar
+                else self.speed_prior(state)
+            ),
         }
+
+    def speed_prior(self, state: Tensor) -> Tensor:
+        """(B, F) state -> (B, 30) m/s: the target speed the learnt ``v_bar`` is a residual of.
+
+        With the situation features: from the current speed towards the road's speed (the limit,
+        or less where the curve ahead allows less; less again where a binding stop line or a
+        lead leaves room only for a stop at ``PRIOR_DECEL`` short of ``PRIOR_GAP_M``), at most
+        ``PRIOR_ACCEL`` up and ``PRIOR_DECEL`` down per second. Heads of the old two features
+        keep the current speed (their former prior)."""
+        names = self.cfg.state_features
+        v0 = state[:, :1]
+        if not {"speed_limit", "curve_speed", "stop_gap", "lead_gap", "lead_speed"} <= set(names):
+            return v0.expand(-1, STEPS)
+        col = {n: state[:, names.index(n)][:, None] for n in names}
+        room_stop = (col["stop_gap"] - PRIOR_GAP_M).clamp_min(0.0)
+        room_lead = (col["lead_gap"] - PRIOR_GAP_M).clamp_min(0.0)
+        v_stop = torch.sqrt(2.0 * PRIOR_DECEL * room_stop)
+        v_lead = torch.sqrt(2.0 * PRIOR_DECEL * room_lead) + col["lead_speed"].clamp_min(0.0)
+        target = torch.minimum(torch.minimum(col["speed_limit"], col["curve_speed"]), v_stop)
+        target = torch.minimum(target, v_lead)
+        t = torch.arange(1, STEPS + 1, dtype=state.dtype) * 0.1
+        change = torch.minimum(torch.maximum(target - v0, -PRIOR_DECEL * t), PRIOR_ACCEL * t)
+        return v0 + change
 
 
 def torch_cost(meas: Tensor, params: dict[str, Tensor], form: str = "risk") -> dict[str, Tensor]:
@@ -184,6 +224,10 @@ class LossConfig:
     weights: dict[str, float] = field(default_factory=lambda: dict.fromkeys(LOSS_TERMS, 1.0))
     distance_temperature_m: float = 1.0
     cost_temperature: float = 1.0
+    # v_bar learnt by L_v alone (the cost sees it without a gradient): a regression of the
+    # demonstrations' speeds on the situation, not a knob the selection terms turn to make
+    # every speed equally cheap
+    v_bar_regression_only: bool = False
 
     def __post_init__(self) -> None:
         unknown = set(self.terms) - set(LOSS_TERMS)

@@ -95,8 +95,11 @@ def batch_terms(
     """Losses of a batch and the sample costs (B, S)."""
     params = heads(b["context"], b["state"])
     form = heads.cfg.form
-    cost = torch_cost(b["meas"], params, form)["cost"]
-    demo_cost = torch_cost(b["demo_meas"][:, None], params, form)["cost"][:, 0]
+    in_cost = params
+    if loss_cfg.v_bar_regression_only:
+        in_cost = {**params, "v_bar": params["v_bar"].detach()}
+    cost = torch_cost(b["meas"], in_cost, form)["cost"]
+    demo_cost = torch_cost(b["demo_meas"][:, None], in_cost, form)["cost"][:, 0]
     dist = sample_distance(b["xy"], b["demo_xy"])
     losses = imitation_losses(
         cost, demo_cost, dist, b["valid"], params["v_bar"], b["demo_speed"], loss_cfg

@@ -306,13 +306,14 @@ class OnnxModel:
     def _describe_cost(self) -> dict[str, Any]:
         heads = self.manifest.raw.get("risk_heads")
         if not heads:
-            return describe_params(default_params())
+            return {"learned": False, **describe_params(default_params())}
+        features = heads.get("state_features", ["speed", "speed_limit"])
         return {
             "learned": True,
             "entry": heads.get("entry"),
             "form": heads.get("form"),
             "time_varying": (heads.get("head_config") or {}).get("time_varying"),
-            "parameters": "per request, from the context feature and [speed, speed limit]",
+            "parameters": f"per request, from the context feature and {features}",
         }
 
     def close(self) -> None:

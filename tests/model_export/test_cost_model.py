@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -79,7 +80,8 @@ def test_heads_start_at_the_handset_cost() -> None:
     np.testing.assert_allclose(p["lam"][1, :, 7].numpy(), d.lam, rtol=1e-5)
     np.testing.assert_allclose(p["w_smooth"][0].numpy(), d.w_smooth, rtol=1e-5)
     assert float(p["w_col"][0, 3]) == pytest.approx(float(d.w_col), rel=1e-5)
-    assert float(p["v_bar"][0, 0]) == pytest.approx(7.0, abs=0.01)
+    # the speed prior: 7 m/s on a free road, 2 m/s^2 towards the limit, after 0.1 s
+    assert float(p["v_bar"][0, 0]) == pytest.approx(7.2, abs=0.01)
 
 
 def test_cost_params_from_outputs_rejects_broken_heads() -> None:
@@ -230,3 +232,23 @@ def test_heads_read_every_state_feature_and_old_checkpoints_keep_two() -> None:
         loaded, _ = load_heads_checkpoint(path)
     assert loaded.cfg.state_features == LEGACY_HEAD_STATE
     assert loaded(torch.randn(2, 8), torch.tensor([[5.0, 13.9]] * 2))["v_bar"].shape == (2, 30)
+
+
+def test_the_speed_prior_moves_towards_what_the_road_allows() -> None:
+    """v_bar at initialisation (or as the prior itself): from standstill on a free road it
+    rises at 2 m/s^2 towards the limit; 10 m before a red line at 8 m/s it falls to the speed a
+    3 m/s^2 stop 2 m short allows, sqrt(2 * 3 * 8); the speed-term weight
+    never drops below its floor."""
+    torch.manual_seed(0)
+    heads = RiskHeads(HeadConfig(context_dim=8, hidden=16, learn_v_bar=False, w_d_floor=0.15))
+    for p in heads.parameters():
+        p.data += 0.5 * torch.randn_like(p)  # trained-like; v_bar must not depend on it
+    free = [0.0, 13.9, 0.0, 60.0, 0.0, 60.0, 13.9]
+    red = [8.0, 13.9, 0.0, 60.0, 0.0, 10.0, 13.9]
+    with torch.no_grad():
+        out = heads(torch.randn(2, 8), torch.tensor([free, red]))
+    v = out["v_bar"]
+    assert float(v[0, -1]) == pytest.approx(6.0, abs=0.01)  # 2 m/s^2 for 3 s
+    assert float(v[0, 9]) == pytest.approx(2.0 + math.log1p(math.exp(-2.0)), abs=1e-3)
+    assert float(v[1, -1]) == pytest.approx(math.sqrt(48.0), abs=0.01)
+    assert torch.all(out["w_d"] >= 0.15)

@@ -72,18 +72,10 @@ def test_default_model_plans_like_torch_on_real_av2_frames(
     assert report["max_abs"] <= 1e-4 and report["same_selection"] >= 0.99
 
 
-def test_default_model_ships_learned_risk_heads_in_parity(default_model: tuple) -> None:
-    from model_export.export_heads import HEADS_NAME, HEADS_WEIGHTS, heads_parity
-    from model_export.train_cost import load_heads_checkpoint
-
+def test_default_model_plans_with_the_hand_set_cost_and_says_why(default_model: tuple) -> None:
+    """The default folder holds the learned predictor only: retrained risk heads failed the
+    closed-loop goals of issue 18 (docs/model.md) and are withheld, and the manifest says so."""
     manifest, _, _ = default_model
-    section = manifest.raw.get("risk_heads")
-    assert section and section["entry"] == HEADS_NAME
-    assert {HEADS_NAME, HEADS_WEIGHTS} <= {f.path for f in manifest.files}
-    heads, _ = load_heads_checkpoint(FOLDER / HEADS_WEIGHTS)
-    report = heads_parity(heads, make_session(FOLDER / HEADS_NAME), contexts=20)
-    assert report["random"]["max_abs"] <= 1e-4
-    # the export's own check on the stage-2 test windows, recorded in the manifest
-    assert section["parity"]["real"]["windows"] > 0
-    assert section["parity"]["real"]["max_abs"] <= 1e-4
-    assert section["parity"]["real"]["same_selection"] >= 0.99
+    assert "risk_heads" not in manifest.raw
+    assert not any(f.path.startswith("risk_heads") for f in manifest.files)
+    assert manifest.raw["cost"].startswith("hand-set") and "docs/model.md" in manifest.raw["cost"]

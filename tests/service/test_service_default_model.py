@@ -26,7 +26,8 @@ def test_default_server_reports_the_committed_model(default_server: Server) -> N
         manifest["name"], manifest["version"], entry["sha256"],
     )  # fmt: skip
     assert info["manifest"]["training"]["data_manifest_sha256"]
-    assert info["cost"]["learned"] is True and info["cost"]["entry"] == "risk_heads.onnx"
+    # the learned predictor with the hand-set cost: the risk heads are withheld (docs/model.md)
+    assert info["cost"]["learned"] is False
 
 
 @pytest.mark.parametrize("enc", ["json", "msgpack"])
