@@ -25,10 +25,17 @@ class Order:
     """One step to execute: trajectory row ``row`` ``[t, x, y, yaw, v, a]`` (box centre, map
     frame) planned from pose ``origin`` ``[x, y, yaw]`` (the ego as the planner was told it;
     None: the true pose). :func:`command` moves the ego by the row's displacement from
-    ``origin``, applied at the ego's true pose, at the row's speed."""
+    ``origin``, applied at the ego's true pose, at the row's speed; where the planner was told an
+    estimate (``EpisodeConfig.lagged``) and ``speed_step`` (m/s) is given, at the ego's true
+    speed changed by it instead: the plan's speed change over one step, as a tracking
+    controller executes it. The row's absolute speed would carry the estimate's error into the
+    vehicle every step (0.2 m/s speed noise became a random speed command, jerk ~25 m/s^3,
+    and braking under a lagging fit fell short of the plan: red lights and rear-end
+    collisions in the closed-loop matrix)."""
 
     row: NDArrayF64
     origin: NDArrayF64 | None = None
+    speed_step: float | None = None
 
 
 class Driver(Protocol):
@@ -174,12 +181,18 @@ class ServiceDriver:
         self.plan = np.asarray(res.trajectory, dtype=np.float64)
         self.plan_age = 0
         last = doc["ego"]["states"][-1]  # [t, x, y, yaw, vx, vy]: where the planner started
-        return Order(self.plan[0], np.array(last[1:4], dtype=np.float64))
+        return Order(self.plan[0], np.array(last[1:4], dtype=np.float64), self._speed_step(0))
+
+    def _speed_step(self, k: int) -> float | None:
+        """The plan's speed change from row ``k`` to ``k + 1`` (m/s; None past its end)."""
+        assert self.plan is not None
+        return float(self.plan[k + 1, 4] - self.plan[k, 4]) if k + 1 < len(self.plan) else None
 
     def _fallback(self, state: NDArrayF64) -> Order:
         if self.plan is not None and self.plan_age + 1 < self.plan.shape[0]:
             self.plan_age += 1
-            return Order(self.plan[self.plan_age], self.plan[self.plan_age - 1, 1:4])
+            k = self.plan_age
+            return Order(self.plan[k], self.plan[k - 1, 1:4], self._speed_step(k))
         return Order(fallback_row(state))
 
     def finish(self, ep: Any) -> None:
@@ -226,6 +239,15 @@ def command(ep: Any, order: Order) -> tuple[NDArrayF64, float]:
     ls, ego = ep.ls, ep.ego
     x, y, yaw = relative_pose(order.row[1:4], order.origin, ep.ego_hist[-1, :3])
     v = float(order.row[4])
+    if order.speed_step is not None and order.origin is not None and ep.cfg.lagged:
+        # tracking: the plan's speed change and turn from the true state, moved along the
+        # mean heading by the mean of the two speeds
+        tx, ty, tyaw, tvx, tvy = (float(c) for c in ep.ego_hist[-1, :5])
+        v_true = math.hypot(tvx, tvy)
+        v = max(v_true + order.speed_step, 0.0)
+        dyaw = math.remainder(float(order.row[3]) - float(order.origin[2]), math.tau)
+        yaw, mid, step = tyaw + dyaw, tyaw + 0.5 * dyaw, 0.5 * (v_true + v) * DT
+        x, y = tx + step * math.cos(mid), ty + step * math.sin(mid)
     half = 0.5 * float(ep.ego_size[0])
     fx, fy = x + half * math.cos(yaw), y + half * math.sin(yaw)
     angle = yaw_to_compass(yaw)

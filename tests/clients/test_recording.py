@@ -373,7 +373,8 @@ def test_live_view_serves_the_same_messages(tmp_path: Path) -> None:
 def learned_server(start_server: Any) -> Any:
     """A service with the committed learned model (multi-modal predictions)."""
     return start_server(
-        RISKMAP_MODEL_DIR=str(Path(__file__).resolve().parents[2] / "models" / "default")
+        RISKMAP_MODEL="learned",  # the clients' servers default to the hand-set model by name
+        RISKMAP_MODEL_DIR=str(Path(__file__).resolve().parents[2] / "models" / "default"),
     )
 
 

@@ -391,7 +391,7 @@ def exported() -> dict[str, set[str]]:
     from service.app import create_app
     from service.settings import Settings
 
-    settings = Settings(model_dir=ROOT / "no-such-model", warmup_runs=1)  # the hand-set model
+    settings = Settings(model="handset", warmup_runs=1)  # the hand-set model, by name
     with TestClient(create_app(settings)) as client:
         deadline = time.monotonic() + 60.0
         while client.get("/readyz").status_code != 200:
