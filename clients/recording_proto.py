@@ -89,7 +89,8 @@ def _sub_messages(field: int, body: np.ndarray) -> np.ndarray:
 def points3(xyz: NDArrayF64, field: int = _LINE_POINTS) -> np.ndarray:
     """Repeated ``Point3`` records of points ``xyz`` (..., P, 3) m: (..., P * 29) uint8."""
     rec = _sub_messages(field, _doubles(xyz, (1, 2, 3)))
-    return rec.reshape(*rec.shape[:-2], -1)
+    # the width spelled out: -1 cannot be inferred for no lines (a fallback has no valid sample)
+    return rec.reshape(*rec.shape[:-2], rec.shape[-2] * rec.shape[-1])
 
 
 def colors(rgba: NDArrayF64, field: int) -> np.ndarray:
@@ -146,7 +147,7 @@ def line_records(
     ]
     if point_rgba is not None:
         pc = colors(np.asarray(point_rgba, dtype=np.float64), _LINE_COLORS)
-        parts.append(pc.reshape(L, -1))
+        parts.append(pc.reshape(L, pc.size // L if L else 0))
     body = np.concatenate(parts, axis=-1)
     return _sub_messages(_SCENE_ENTITY_LINES, body)
 

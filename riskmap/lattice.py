@@ -209,6 +209,28 @@ def grid_sizes(num_samples: int, num_routes: int, cfg: LatticeConfig) -> tuple[i
     return n_d, n_long
 
 
+def _grid(num_samples: int, num_routes: int, cfg: LatticeConfig) -> tuple[int, int]:
+    """(lateral offsets, end speeds per speed time) per line: :func:`grid_sizes`' shape, the
+    lateral count moved by at most one odd step and the speed count chosen so that the total
+    ``R * n_d * (len(speed_times) * per_time + len(stop_times))`` is nearest the request (the
+    speed profiles come in one group per speed time, which rounding alone put 6-8 % off)."""
+    n_d0, _ = grid_sizes(num_samples, num_routes, cfg)
+    R, n_times, n_stop = max(num_routes, 1), len(cfg.speed_times), len(cfg.stop_times)
+    best: tuple[float, int, int, int] | None = None
+    for n_d in (n_d0, n_d0 - 2, n_d0 + 2):
+        if n_d < 3:
+            continue
+        per_line = num_samples / (R * n_d)
+        for per_time in {max(2, math.floor((per_line - n_stop) / n_times)),
+                         max(2, math.ceil((per_line - n_stop) / n_times))}:  # fmt: skip
+            err = abs(R * n_d * (n_times * per_time + n_stop) - num_samples)
+            key = (err, abs(n_d - n_d0), n_d, per_time)
+            if best is None or key < best:
+                best = key
+    assert best is not None
+    return best[2], best[3]
+
+
 def frenet_start(
     ref: ReferenceLine, speed: float, accel: float, yaw_rate: float
 ) -> tuple[float, float, float, float, float, float]:
@@ -311,13 +333,13 @@ def sample_lattice(
     max_lat = max(cfg.max_lateral_accel, 1.1 * lat_now)
     max_curv = max(cfg.max_curvature, 1.1 * abs(ctx.ego_yaw_rate) / v0 if v0 > 1.0 else 0.0)
     limits = (max_curv, max_lat)
-    n_d, n_long = grid_sizes(num_samples, len(ctx.routes), cfg)
+    n_d, per_time = _grid(num_samples, len(ctx.routes), cfg)
     n_stop = len(cfg.stop_times)
-    n_speed = n_long - n_stop
     v_lo, v_hi = max(0.0, v0 - cfg.speed_down), v0 + cfg.speed_up
     n_times = len(cfg.speed_times)
-    per_time = max(2, round(n_speed / n_times))
-    speeds = np.tile(np.linspace(v_lo, v_hi, per_time), n_times)
+    grid = np.linspace(v_lo, v_hi, per_time)
+    grid[np.argmin(np.abs(grid - v0))] = v0  # keeping the current speed is always a sample
+    speeds = np.tile(grid, n_times)
     n_speed = len(speeds)
     n_long = n_speed + n_stop
     v_end = np.concatenate((speeds, np.zeros(n_stop)))

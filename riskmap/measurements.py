@@ -10,8 +10,9 @@ For S lattice samples and T = 30 steps:
 - ``d_tl`` (S, T) m: signed distance from the ego's front to the stop line of a red or yellow
   light on the sample's way, positive before the line and negative once crossed; ``D_TL_NONE``
   where no such line is on the way. "On the way": the front point's projection falls within the
-  stop line (extended at each end by the ego's half width less ``STOP_LINE_OVERLAP_M``, at
-  least ``STOP_LINE_MARGIN``) and the sample has not passed beside it.
+  stop line (extended at each open end by the ego's half width less ``STOP_LINE_OVERLAP_M``, at
+  least ``STOP_LINE_MARGIN``; by ``STOP_LINE_MARGIN`` only where another lane's stop line
+  continues the bar) and the sample has not passed beside it.
 - ``p_col`` (S, T): probability that the ego box overlaps any agent's box at that step, under
   the agents' predicted SeqMVN mixtures (both footprints counted exactly: the set of agent
   centres that collide is the Minkowski sum of the two boxes, an octagon, and the Gaussian mass
@@ -45,6 +46,7 @@ STOP_LINE_MARGIN = 0.5  # m: the least a line is extended at each end
 # from the front's centre only, a braking plan could slip past the end of a short (one-lane)
 # line by drifting to the lane edge (found by the kinematic loop with noisy positions).
 STOP_LINE_OVERLAP_M = 0.2
+STOP_BAR_GAP_M = 0.5  # m: another stop line this near an end, and this near the line, continues it
 STOP_LINE_MIN_FACING = 0.5  # cos of the largest angle between the ego heading and a line normal
 BLOCK_ELEMENTS = 1 << 21  # elements per block of a gate's temporaries (8 MB of float32)
 PAIR_BLOCK = 1 << 12  # (sample, step, agent) triples integrated per block (x modes): 4096
@@ -233,20 +235,41 @@ def emergency_stop_distance(speed: float, accel: float) -> float:
     return d + v_r**2 / (2 * EMERGENCY_DECEL)
 
 
+def _open_ends(
+    a_pt: NDArrayF64, u: NDArrayF64, length: float, others: NDArrayF64, reach: float
+) -> tuple[bool, bool]:
+    """Whether the start and the end of the line (start ``a_pt`` (2,), unit direction ``u``,
+    ``length`` m) are open: no other stop line (``others`` (K, 2, 2), ego frame) continues the
+    bar there, i.e. none has a point within ``reach`` m beyond that end and within
+    ``STOP_BAR_GAP_M`` of the line. A red lane's line beside a green one must not be extended
+    over the green lane."""
+    if not len(others):
+        return True, True
+    pts = others.reshape(-1, 2) - a_pt
+    along = pts @ u
+    off = np.abs(pts @ np.array([-u[1], u[0]]))
+    near = off <= STOP_BAR_GAP_M
+    lo = near & (along < STOP_BAR_GAP_M) & (along >= -reach - STOP_BAR_GAP_M)
+    hi = near & (along > length - STOP_BAR_GAP_M) & (along <= length + reach + STOP_BAR_GAP_M)
+    return not bool(lo.any()), not bool(hi.any())
+
+
 def _active_lines(
     ctx: DrivingContext,
-) -> list[tuple[NDArrayF64, NDArrayF64, NDArrayF64, float, int, float]]:
+) -> list[tuple[NDArrayF64, NDArrayF64, NDArrayF64, float, int, float, float, float]]:
     """The red and yellow stop lines the ego approaches: (start point a (2,), unit direction u
     (2,) along the line, its normal n (2,) pointing back at an ego approaching along +x,
     length m, state code, side0: the distance of the ego's front at t = 0 before the line, m,
-    >= 0); lines behind the front, turned more than 60 degrees from facing it, or of zero
-    length are left out."""
+    >= 0, and how far the line counts beyond its start and its end, m: the ego's half width
+    less ``STOP_LINE_OVERLAP_M`` at an open end, ``STOP_LINE_MARGIN`` where another stop line
+    continues the bar, :func:`_open_ends`); lines behind the front, turned more than 60 degrees
+    from facing it, or of zero length are left out."""
     out = []
     active = np.isin(ctx.light_states, (RED, YELLOW))
     front0 = np.array([float(ctx.ego_size[0]) / 2, 0.0])
-    for a_pt, b_pt, state in zip(
-        ctx.stop_lines[active, 0], ctx.stop_lines[active, 1], ctx.light_states[active], strict=True
-    ):
+    wide = max(STOP_LINE_MARGIN, float(ctx.ego_size[1]) / 2 - STOP_LINE_OVERLAP_M)
+    for k in np.flatnonzero(active):
+        a_pt, b_pt, state = ctx.stop_lines[k, 0], ctx.stop_lines[k, 1], ctx.light_states[k]
         seg = b_pt - a_pt
         length = float(np.linalg.norm(seg))
         if length < 1e-6:
@@ -260,7 +283,11 @@ def _active_lines(
         side0 = float(nrm @ (front0 - a_pt))
         if side0 < 0:
             continue  # the ego's front is already past it: a line behind never binds
-        out.append((a_pt, u, nrm, length, int(state), side0))
+        others = np.delete(ctx.stop_lines, k, axis=0)
+        open_lo, open_hi = _open_ends(a_pt, u, length, others, wide)
+        m_lo = wide if open_lo else STOP_LINE_MARGIN
+        m_hi = wide if open_hi else STOP_LINE_MARGIN
+        out.append((a_pt, u, nrm, length, int(state), side0, m_lo, m_hi))
     return out
 
 
@@ -279,7 +306,7 @@ def binding_stop_lines(ctx: DrivingContext) -> list[tuple[float, bool]]:
     emergency = emergency_stop_distance(ctx.ego_speed, ctx.ego_accel)
     return [
         (side0, _binds(ctx, state, side0, emergency))
-        for _, _, _, _, state, side0 in _active_lines(ctx)
+        for _, _, _, _, state, side0, _, _ in _active_lines(ctx)
     ]
 
 
@@ -314,12 +341,11 @@ def light_distance(
     front = xy + half_len * np.stack((np.cos(yaw), np.sin(yaw)), axis=-1)  # (S, T, 2)
     v0 = ctx.ego_speed
     emergency = emergency_stop_distance(v0, ctx.ego_accel)
-    margin = max(STOP_LINE_MARGIN, float(ctx.ego_size[1]) / 2 - STOP_LINE_OVERLAP_M)
-    for a_pt, u, nrm, length, state, side0 in lines:
+    for a_pt, u, nrm, length, state, side0, m_lo, m_hi in lines:
         rel = front - a_pt
         delta = rel @ nrm  # (S, T) signed distance to the line
         along = rel @ u
-        within = (along >= -margin) & (along <= length + margin)
+        within = (along >= -m_lo) & (along <= length + m_hi)
         # crossing between consecutive points (the first step crosses from the t = 0 front)
         prev = np.concatenate((np.full((S, 1), side0), delta[:, :-1]), axis=1)
         crossing = (prev >= 0) & (delta < 0) & within
@@ -342,7 +368,10 @@ def light_distance(
         too_fast = np.any(on_way & (delta >= 0) & (speed**2 > 2 * allowed * room), axis=1)
         crosses |= crossed[:, -1] | enters | too_fast
         if v0 < STOP_HOLD_SPEED and room0 < STOP_HOLD_M:  # hold: no speeding up, end stopped
-            crosses |= np.any(speed > max(v0, 0.05) + 1e-3, axis=1) | (speed[:, -1] > 0.05)
+            # only samples whose front comes before the line's span: a red line of another
+            # lane beside the ego's held it on a green lane (a city network, 19 s)
+            held = np.any(on_way, axis=1)
+            crosses |= held & (np.any(speed > max(v0, 0.05) + 1e-3, axis=1) | (speed[:, -1] > 0.05))
     return d_tl, crosses
 
 

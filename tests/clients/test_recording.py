@@ -237,6 +237,23 @@ def test_recording_reads_back(tmp_path: Path) -> None:
     assert png.read_bytes().startswith(b"\x89PNG") and png.stat().st_size > 30_000
 
 
+def test_a_fallback_answer_without_a_valid_sample_records(tmp_path: Path) -> None:
+    """An answer whose samples are all excluded (a fallback, the ego boxed in by a wall) is a
+    cycle like any other: a closed-loop episode in a city network stopped at its first one
+    (the encoder could not infer the width of no lines)."""
+    doc = straight_road(lanes=1, ego_speed=10.0, obstacles=[(6.0, 0.0, 2.0, 3.5)])
+    doc["options"] = {"return": "full", "num_samples": 60}
+    resp = _plain(plan_request(doc))
+    assert resp["status"] == "fallback" and not any(resp["samples"]["valid"])
+    path = tmp_path / "fallback.mcap"
+    with Recorder(path) as rec:
+        rec.cycle(0.0, doc, resp, latency_ms=3.0)
+    m = read_recording(path).cycle(0)
+    entities = m["/plan/samples"].entities
+    assert len(entities) == resp["samples"]["count"]
+    assert all(_meta(e)["valid"] == "False" for e in entities)
+
+
 def test_recorder_refuses_time_going_back_and_a_recorder_without_sinks(tmp_path: Path) -> None:
     (_, req, resp), *_ = _cycles(1)
     with Recorder(tmp_path / "a.mcap") as rec:

@@ -98,6 +98,27 @@ def test_a_plan_cannot_slip_past_the_end_of_a_red_line() -> None:
     assert crosses.tolist() == [True, True, False]
 
 
+@pytest.mark.parametrize("neighbour", [None, "green"])
+def test_a_red_lane_line_does_not_reach_over_the_green_lane_beside_it(
+    neighbour: str | None,
+) -> None:
+    """Lane 0's red line ends at y = 1.75; a sample with its front's centre at y = 2.4 (0.65 m
+    beyond the end) crosses it when nothing continues the bar there (an open end: the front's
+    edge is still over the line), but not when lane 1's green line continues it: there it
+    crosses on green (in a city network an ego 1 m off its lane's centre stood 19 s before the
+    red line of the lane beside its own)."""
+    doc = straight_road(lanes=2, ego_speed=8.0, lights=[(22.4, "red")])
+    lights = [{"id": "R", "stop_line": [[22.4, -1.75], [22.4, 1.75]], "state": "red"}]
+    if neighbour:
+        lights.append({"id": "G", "stop_line": [[22.4, 1.75], [22.4, 5.25]], "state": neighbour})
+    doc["map"]["traffic_lights"] = lights
+    ctx = DrivingContext.from_request(doc)
+    t = np.arange(1, 31) * 0.1
+    xy = np.stack((8.0 * t, np.full(30, 2.4)), axis=-1)[None]  # (1, 30, 2)
+    _, crosses = light_distance(ctx, xy, np.zeros((1, 30)), np.full((1, 30), 8.0))
+    assert bool(crosses[0]) is (neighbour is None)
+
+
 def test_green_and_unknown_lights_are_not_constraints() -> None:
     for state in ("green", "unknown"):
         _, _, m = _measure(straight_road(lanes=1, ego_speed=10.0, lights=[(30.0, state)]))
