@@ -80,7 +80,13 @@ def test_accepts_what_pydantic_accepts(seed: int, enc: str) -> None:
     assert 1 <= len(our_err.issues) <= MAX_ISSUES
     first = our_err.issues[0].loc
     if first:
-        assert first in {i.loc for i in their_err.issues}, (our_err, their_err)
+        # the same place, or inside a list pydantic refuses as a whole: a JSON array's length
+        # is known only at its end, so a bad item among the first ones is found before the
+        # list's bound (60 routes, the second one malformed: ours at the point, pydantic at
+        # the list)
+        theirs_at = {i.loc for i in their_err.issues}
+        inside = any(first[: len(loc)] == loc for loc in theirs_at if loc)
+        assert first in theirs_at or inside, (our_err, their_err)
 
 
 def test_the_strict_pass_takes_valid_requests() -> None:
