@@ -240,14 +240,7 @@ def command(ep: Any, order: Order) -> tuple[NDArrayF64, float]:
     x, y, yaw = relative_pose(order.row[1:4], order.origin, ep.ego_hist[-1, :3])
     v = float(order.row[4])
     if order.speed_step is not None and order.origin is not None and ep.cfg.lagged:
-        # tracking: the plan's speed change and turn from the true state, moved along the
-        # mean heading by the mean of the two speeds
-        tx, ty, tyaw, tvx, tvy = (float(c) for c in ep.ego_hist[-1, :5])
-        v_true = math.hypot(tvx, tvy)
-        v = max(v_true + order.speed_step, 0.0)
-        dyaw = math.remainder(float(order.row[3]) - float(order.origin[2]), math.tau)
-        yaw, mid, step = tyaw + dyaw, tyaw + 0.5 * dyaw, 0.5 * (v_true + v) * DT
-        x, y = tx + step * math.cos(mid), ty + step * math.sin(mid)
+        x, y, yaw, v = tracking_step(order, ep.ego_hist[-1, :5])
     half = 0.5 * float(ep.ego_size[0])
     fx, fy = x + half * math.cos(yaw), y + half * math.sin(yaw)
     angle = yaw_to_compass(yaw)
@@ -259,6 +252,20 @@ def command(ep: Any, order: Order) -> tuple[NDArrayF64, float]:
     speed = max(v, 0.0)
     ls.vehicle.setSpeed(ego, speed)
     return np.array([x, y, yaw, v * math.cos(yaw), v * math.sin(yaw)]), speed
+
+
+def tracking_step(order: Order, state: NDArrayF64) -> tuple[float, float, float, float]:
+    """The next pose and speed ``(x, y, yaw, v)`` (m, rad, m/s) of an ego at true ``state``
+    ``[x, y, yaw, vx, vy]`` executing ``order`` as a tracking controller: its speed changed by
+    ``order.speed_step`` (at least 0), its yaw by the plan's turn from ``order.origin`` to the
+    row, moved ``DT`` along the mean heading at the mean of the two speeds."""
+    assert order.origin is not None and order.speed_step is not None
+    tx, ty, tyaw, tvx, tvy = (float(c) for c in state[:5])
+    v_true = math.hypot(tvx, tvy)
+    v = max(v_true + order.speed_step, 0.0)
+    dyaw = math.remainder(float(order.row[3]) - float(order.origin[2]), math.tau)
+    yaw, mid, step = tyaw + dyaw, tyaw + 0.5 * dyaw, 0.5 * (v_true + v) * DT
+    return tx + step * math.cos(mid), ty + step * math.sin(mid), yaw, v
 
 
 def relative_pose(
