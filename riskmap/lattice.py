@@ -338,7 +338,8 @@ def sample_lattice(
     v_lo, v_hi = max(0.0, v0 - cfg.speed_down), v0 + cfg.speed_up
     n_times = len(cfg.speed_times)
     grid = np.linspace(v_lo, v_hi, per_time)
-    grid[np.argmin(np.abs(grid - v0))] = v0  # keeping the current speed is always a sample
+    if v0 >= cfg.snap_speed:  # keeping the current speed is a sample (not a creep: below it)
+        grid[np.argmin(np.abs(grid - v0))] = v0
     speeds = np.tile(grid, n_times)
     n_speed = len(speeds)
     n_long = n_speed + n_stop
