@@ -44,7 +44,6 @@ from riskmap.model_io import (
     RISK_HEADS_OUTPUT_SPEC,
     cost_params_from_outputs,
 )
-from riskmap.situation import HEAD_STATE_SCALE
 
 HEADS_NAME = "risk_heads.onnx"
 HEADS_WEIGHTS = "risk_heads.pt"
@@ -82,7 +81,7 @@ def export_heads_onnx(heads: RiskHeads, path: Path) -> None:
     import onnx
 
     d = heads.cfg.context_dim
-    scales = torch.tensor([HEAD_STATE_SCALE[f] for f in heads.cfg.state_features])
+    scales = heads.state_scale  # (F,) the features' unit ranges, as the heads scale them
     ex = (
         torch.randn(3, d),
         torch.rand(3, len(scales), generator=torch.Generator().manual_seed(0)) * scales,
@@ -135,7 +134,7 @@ def heads_parity(
     d = heads.cfg.context_dim
     scale = float(np.std(real["context"])) if real is not None and len(real["context"]) else 1.0
     worst_abs, worst_rel = 0.0, 0.0
-    scales = np.array([HEAD_STATE_SCALE[f] for f in heads.cfg.state_features])
+    scales = heads.state_scale.numpy()
     for i in range(contexts):
         b = 1 + i % 7
         ctx = (rng.standard_normal((b, d)) * scale).astype(np.float32)

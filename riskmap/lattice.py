@@ -199,23 +199,15 @@ def lateral_profiles(
 
 
 def grid_sizes(num_samples: int, num_routes: int, cfg: LatticeConfig) -> tuple[int, int]:
-    """(lateral offsets, longitudinal profiles) per reference line for a requested total.
-
-    The lateral count is odd so that offset 0 (the line itself) is always sampled.
-    """
-    per = max(num_samples / max(num_routes, 1), 6.0)
-    n_d = max(3, 2 * round((math.sqrt(per / cfg.aspect) - 1) / 2) + 1)  # nearest odd
-    n_long = max(len(cfg.stop_times) + 2, round(per / n_d))
-    return n_d, n_long
-
-
-def _grid(num_samples: int, num_routes: int, cfg: LatticeConfig) -> tuple[int, int]:
-    """(lateral offsets, end speeds per speed time) per line: :func:`grid_sizes`' shape, the
-    lateral count moved by at most one odd step and the speed count chosen so that the total
-    ``R * n_d * (len(speed_times) * per_time + len(stop_times))`` is nearest the request (the
-    speed profiles come in one group per speed time, which rounding alone put 6-8 % off)."""
-    n_d0, _ = grid_sizes(num_samples, num_routes, cfg)
+    """(lateral offsets ``n_d``, end speeds per speed time ``per_time``) per reference line for a
+    requested total. The lateral count is odd so that offset 0 (the line itself) is always
+    sampled, about ``sqrt(per line / aspect)`` and moved by at most one odd step, and the speed
+    count chosen with it so that the total ``R * n_d * (len(speed_times) * per_time +
+    len(stop_times))`` is nearest the request (the speed profiles come in one group per speed
+    time, which rounding alone put 6-8 % off)."""
     R, n_times, n_stop = max(num_routes, 1), len(cfg.speed_times), len(cfg.stop_times)
+    per = max(num_samples / R, 6.0)
+    n_d0 = max(3, 2 * round((math.sqrt(per / cfg.aspect) - 1) / 2) + 1)  # nearest odd
     best: tuple[float, int, int, int] | None = None
     for n_d in (n_d0, n_d0 - 2, n_d0 + 2):
         if n_d < 3:
@@ -319,7 +311,7 @@ def sample_lattice(
 ) -> Lattice:
     """Sample about ``num_samples`` trajectories on every reference line of ``ctx``.
 
-    The actual count is ``R * n_d * n_long`` from :func:`grid_sizes` (close to the request).
+    The actual count is ``R * n_d * n_long`` from :func:`grid_sizes` (nearest the request).
     """
     cfg = cfg or LatticeConfig()
     v0 = ctx.ego_speed
@@ -333,7 +325,7 @@ def sample_lattice(
     max_lat = max(cfg.max_lateral_accel, 1.1 * lat_now)
     max_curv = max(cfg.max_curvature, 1.1 * abs(ctx.ego_yaw_rate) / v0 if v0 > 1.0 else 0.0)
     limits = (max_curv, max_lat)
-    n_d, per_time = _grid(num_samples, len(ctx.routes), cfg)
+    n_d, per_time = grid_sizes(num_samples, len(ctx.routes), cfg)
     n_stop = len(cfg.stop_times)
     v_lo, v_hi = max(0.0, v0 - cfg.speed_down), v0 + cfg.speed_up
     n_times = len(cfg.speed_times)

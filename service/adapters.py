@@ -85,7 +85,8 @@ def _risk_heads(sessions: dict[str, Any], manifest: Manifest) -> tuple[Any, str,
             f"{manifest.name}: risk_heads entry {entry!r} is not a listed ONNX file "
             f"or its form {form!r} is unknown"
         )
-    ins = {i.name for i in session.get_inputs()}
+    inputs = {i.name: i for i in session.get_inputs()}
+    ins = set(inputs)
     outs = {o.name for o in session.get_outputs()}
     if ins != set(RISK_HEADS_INPUT_SPEC) or not set(RISK_HEADS_OUTPUT_SPEC) <= outs:
         raise ModelLoadError(
@@ -96,8 +97,7 @@ def _risk_heads(sessions: dict[str, Any], manifest: Manifest) -> tuple[Any, str,
         features = check_state_features(section.get("state_features", LEGACY_HEAD_STATE))
     except (TypeError, ValueError) as exc:
         raise ModelLoadError(f"{manifest.name}: risk_heads.state_features: {exc}") from None
-    dims = session.get_inputs()
-    width = next((i.shape[-1] for i in dims if i.name == "state"), None)
+    width = inputs["state"].shape[-1]
     if isinstance(width, int) and width != len(features):
         raise ModelLoadError(
             f"{manifest.name}: the risk heads take a state of {width}, the manifest names "

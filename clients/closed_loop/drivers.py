@@ -237,10 +237,11 @@ def command(ep: Any, order: Order) -> tuple[NDArrayF64, float]:
     ``moveToXY(keepRoute=3)`` (keepRoute=2 where SUMO refuses, counted in ``move_errors``) and
     ``setSpeed``. Returns the new box state [x, y, yaw, vx, vy] and speed (m/s)."""
     ls, ego = ep.ls, ep.ego
-    x, y, yaw = relative_pose(order.row[1:4], order.origin, ep.ego_hist[-1, :3])
-    v = float(order.row[4])
     if order.speed_step is not None and order.origin is not None and ep.cfg.lagged:
         x, y, yaw, v = tracking_step(order, ep.ego_hist[-1, :5])
+    else:
+        x, y, yaw = relative_pose(order.row[1:4], order.origin, ep.ego_hist[-1, :3])
+        v = float(order.row[4])
     half = 0.5 * float(ep.ego_size[0])
     fx, fy = x + half * math.cos(yaw), y + half * math.sin(yaw)
     angle = yaw_to_compass(yaw)
