@@ -22,6 +22,8 @@ import numpy as np
 from riskmap.contract import DT, MAX_HISTORY_ROWS
 from riskmap.types import NDArrayF64
 
+MAX_CURVATURE = 0.25  # 1/m: the tightest turn a tracking-executed ego makes (4 m radius)
+
 # scripted agent: scene time t (s) -> (x, y, yaw, vx, vy) in the map frame
 AgentScript = Callable[[float], tuple[float, float, float, float, float]]
 # light schedule: scene time t (s) -> plan-v1 light state
@@ -224,10 +226,11 @@ def run_loop(
         execution: ``"plan"``: the ego's new state is the answer's row at t = 0.1 s (what the
             SUMO closed loop does with ``moveToXY``); ``"tracking"``: the ego executes the
             plan's commands from its *true* state, as a tracking controller would: its speed
-            changes by the plan's speed change over one step (rows 1 -> 2), its yaw by the
-            plan's yaw change, and it moves along the mean heading. The two agree when the
-            planner is told the truth; they differ in how estimation errors act (the first
-            moves the vehicle by them, the second only commands from them).
+            changes by the plan's speed change over one step (rows 1 -> 2), its yaw at the
+            plan's curvature over that step (at most ``MAX_CURVATURE``) for the distance
+            moved, and it moves along the mean heading. The two agree when the planner is
+            told the truth; they differ in how estimation errors act (the first moves the
+            vehicle by them, the second only commands from them).
     """
     est = estimation or Estimation()
     rng = np.random.default_rng(est.seed)
@@ -260,8 +263,13 @@ def run_loop(
             nxt = response["trajectory"][1]
             _, x, y, yaw, v, _ = truth[-1]
             v_new = max(v + (nxt[4] - row[4]), 0.0)
-            yaw_new = yaw + float(np.angle(np.exp(1j * (nxt[3] - row[3]))))
-            step, mid = 0.5 * (v + v_new) * DT, 0.5 * (yaw + yaw_new)
+            step = 0.5 * (v + v_new) * DT
+            # the plan's curvature over the step (rows 1 -> 2), turned for the distance moved
+            ds = float(np.hypot(nxt[1] - row[1], nxt[2] - row[2]))
+            dyaw = float(np.angle(np.exp(1j * (nxt[3] - row[3]))))
+            curv = np.clip(dyaw / ds, -MAX_CURVATURE, MAX_CURVATURE) if ds > 1e-6 else 0.0
+            yaw_new = yaw + float(curv) * step
+            mid = 0.5 * (yaw + yaw_new)
             x_new, y_new = x + step * np.cos(mid), y + step * np.sin(mid)
             new = np.array([[round(now + DT, 10), x_new, y_new, yaw_new, v_new, row[5]]])
         else:

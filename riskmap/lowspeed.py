@@ -15,7 +15,13 @@ end the sample follows the line at its offset.
 The path to a line at along-line distance ``D`` ahead of the ego's projection has Hermite
 tangents of length ``eta * chord``, ``eta`` the one of ``TANGENT_SCALES`` with the least peak
 curvature; ``D`` is the distance the profile travels in the horizon, at least ``MIN_REACH_M``
-(a standing car's samples still point into the lane, gently enough to be steerable).
+(a standing car's samples still point into the lane, gently enough to be steerable) and at
+least ``MERGE_RATIO`` times the lateral distance the path moves across the line, times the
+cosine of the ego's heading off the line (a quintic merge over ``D`` peaks at a heading of
+``atan(1.875 dd / D)`` off the line: 25 degrees at the ratio 4; a car standing across its line
+turns into it over the shortest reach). Without that bound a car standing two lanes from its
+route line merged over 10 m at ~50 degrees, into a queue it then stood across (closed loop,
+``random`` seed 8).
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from riskmap.types import NDArrayF64
 
 LOW_SPEED = 3.0  # m/s: below this the lattice samples paths in the plane
 MIN_REACH_M = 10.0  # m along the line: the shortest merge of a path into its line
+MERGE_RATIO = 4.0  # a path's reach is at least this times the lateral distance it crosses
 TANGENT_SCALES = (0.6, 0.8, 1.0, 1.3)  # Hermite tangent lengths / chord length tried per path
 PATH_POINTS = 48  # points per path (curve parameter u in [0, 1])
 # a path ends this many times the distance its profile travels along the line (at least
@@ -175,12 +182,17 @@ def lowspeed_states(
     """
     n_d, (n_long, T) = len(offsets), ell.shape
     K = n_d * n_long
-    s0, _ = ref.origin_frenet
+    s0, d0 = ref.origin_frenet
     travel = np.broadcast_to(ell[:, -1], (n_d, n_long)).reshape(K)
     off = np.repeat(offsets, n_long)  # (K,)
+    # a lane change (the car along its line) merges gently; a car standing across its line
+    # turns into it over the shortest reach: the bound fades with the heading's cosine
+    _, _, th0, _ = ref.interpolate(np.array([s0]))
+    along = max(float(np.cos(th0[0])), 0.0)
+    shortest = np.maximum(MIN_REACH_M, MERGE_RATIO * along * np.abs(off - d0))  # (K,) m
     best: list[NDArrayF64] | None = None
     for mult in REACH_MULTIPLES:
-        reach = np.maximum(mult * travel, MIN_REACH_M)  # (K,)
+        reach = np.maximum(mult * travel, shortest)  # (K,)
         x_r, y_r, th, kr = ref.interpolate(s0 + reach)
         end = np.stack((x_r - off * np.sin(th), y_r + off * np.cos(th)), axis=-1)
         end_k = kr / np.clip(1.0 - kr * off, 0.2, 5.0)

@@ -24,11 +24,10 @@ from riskmap.lattice import (
     T_GRID,
     Lattice,
     LatticeConfig,
-    frenet_start,
-    frenet_to_cartesian,
     heading_offset,
     sample_lattice,
 )
+from riskmap.lowspeed import lowspeed_states
 from riskmap.measurements import D_TL_NONE, CollisionSetup, Measurements, measure
 from riskmap.prediction import Prediction, constant_velocity, prediction_document
 from riskmap.types import NDArrayBool, NDArrayF64
@@ -142,38 +141,35 @@ def stopping_decel(ctx: DrivingContext, m: Measurements | None = None) -> float:
     return float(np.clip(need, FALLBACK_DECEL, EMERGENCY_DECEL))
 
 
-STOP_ALONG_LINE_RAD = 0.3  # the fallback stop follows the first line only when this aligned
+STOP_AGAINST_LINE_RAD = 1.6  # past this off the first line's heading the stop ignores the line
 
 
 def stopping_trajectory(ctx: DrivingContext, decel: float = FALLBACK_DECEL) -> NDArrayF64:
     """A stop: (30, 6) [t, x, y, yaw, v, a], ego frame.
 
     Decelerates at ``decel`` m/s^2 (``FALLBACK_DECEL``, comfortable, unless the planner needs
-    more: :func:`stopping_decel`) until standstill: along the first route line holding the
-    current lateral offset when the ego is within ``STOP_ALONG_LINE_RAD`` of the line's heading,
-    otherwise along its own heading on an arc of its current curvature (a car standing or
-    turning across its line stops where it points: it cannot snap to the line's heading).
+    more: :func:`stopping_decel`) until standstill, along a path that starts along the ego's
+    heading with its current curvature and merges into the first route line at the current
+    lateral offset (:func:`riskmap.lowspeed.lowspeed_states`, the low-speed lattice's paths):
+    the first row turns no more than the car can in 0.1 s. (The stop used to follow the line
+    with the line's heading from its first row whenever the ego was within 0.3 rad of it: a yaw
+    jump of up to 17 degrees at no distance, which a closed-loop ego creeping into a queue was
+    turned by, fallback after fallback.) More than ``STOP_AGAINST_LINE_RAD`` off the line
+    (facing against it), along the ego's own heading on an arc of its current curvature.
     """
     ref = ctx.routes[0]
     t = T_GRID
     v0 = max(ctx.ego_speed, 0.0)
-    if heading_offset(ref) <= STOP_ALONG_LINE_RAD:
-        s0, sd0, _, d0, _, _ = frenet_start(ref, v0, 0.0, 0.0)
-        sd0 = max(sd0, 0.0)  # facing against the line: stop where it stands
-    else:
-        s0, sd0, d0 = 0.0, v0, 0.0
-    t_stop = sd0 / decel
+    t_stop = v0 / decel
     tc = np.minimum(t, t_stop)
-    s = s0 + sd0 * tc - 0.5 * decel * tc**2
-    s_d = np.maximum(sd0 - decel * t, 0.0)
+    s = v0 * tc - 0.5 * decel * tc**2  # (31,) arc length travelled, m
+    s_d = np.maximum(v0 - decel * t, 0.0)
     s_dd = np.where(t < t_stop, -decel, 0.0)
-    if heading_offset(ref) <= STOP_ALONG_LINE_RAD:
-        z = np.zeros_like(t)
-        xy, yaw, v, a, _ = frenet_to_cartesian(
-            ref, s[None], s_d[None], s_dd[None], (z + d0)[None], z[None], z[None]
-        )
-        return np.column_stack((t[1:], xy[0, 1:], yaw[0, 1:], v[0, 1:], a[0, 1:]))
     k = float(np.clip(ctx.ego_yaw_rate / max(v0, 1.0), -0.25, 0.25))
+    if heading_offset(ref) <= STOP_AGAINST_LINE_RAD:
+        _, d0 = ref.origin_frenet
+        xy, yaw, _, _, _ = lowspeed_states(ref, np.array([d0]), s[None], k)
+        return np.column_stack((t[1:], xy[0, 1:], yaw[0, 1:], s_d[1:], s_dd[1:]))
     yaw = k * s
     if abs(k) > 1e-9:
         x, y = np.sin(k * s) / k, (1.0 - np.cos(k * s)) / k

@@ -255,17 +255,30 @@ def command(ep: Any, order: Order) -> tuple[NDArrayF64, float]:
     return np.array([x, y, yaw, v * math.cos(yaw), v * math.sin(yaw)]), speed
 
 
+MAX_CURVATURE = 0.25  # 1/m: the tightest turn the executed ego makes (a 4 m radius)
+
+
 def tracking_step(order: Order, state: NDArrayF64) -> tuple[float, float, float, float]:
     """The next pose and speed ``(x, y, yaw, v)`` (m, rad, m/s) of an ego at true ``state``
     ``[x, y, yaw, vx, vy]`` executing ``order`` as a tracking controller: its speed changed by
-    ``order.speed_step`` (at least 0), its yaw by the plan's turn from ``order.origin`` to the
-    row, moved ``DT`` along the mean heading at the mean of the two speeds."""
+    ``order.speed_step`` (at least 0), moved ``DT`` at the mean of the two speeds along the
+    plan's path, i.e. turning at the plan's curvature over this step (its turn from
+    ``order.origin`` to the row over the distance between them, at most ``MAX_CURVATURE``) for
+    the distance it travels. A car turns only as it moves: the plan's yaw change applied as
+    such turned a creeping ego by whatever a plan's first row said (a fallback's 0.28 rad at
+    4 cm of travel; closed loop ``random`` seed 8)."""
     assert order.origin is not None and order.speed_step is not None
     tx, ty, tyaw, tvx, tvy = (float(c) for c in state[:5])
     v_true = math.hypot(tvx, tvy)
     v = max(v_true + order.speed_step, 0.0)
-    dyaw = math.remainder(float(order.row[3]) - float(order.origin[2]), math.tau)
-    yaw, mid, step = tyaw + dyaw, tyaw + 0.5 * dyaw, 0.5 * (v_true + v) * DT
+    dyaw_plan = math.remainder(float(order.row[3]) - float(order.origin[2]), math.tau)
+    ds_plan = math.hypot(
+        float(order.row[1]) - order.origin[0], float(order.row[2]) - order.origin[1]
+    )
+    step = 0.5 * (v_true + v) * DT
+    curvature = dyaw_plan / ds_plan if ds_plan > 1e-6 else 0.0
+    dyaw = max(-MAX_CURVATURE, min(MAX_CURVATURE, curvature)) * step
+    yaw, mid = tyaw + dyaw, tyaw + 0.5 * dyaw
     return tx + step * math.cos(mid), ty + step * math.sin(mid), yaw, v
 
 

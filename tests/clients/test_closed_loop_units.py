@@ -15,7 +15,7 @@ import pytest
 
 from clients.closed_loop.checks import STUCK_STEPS, _CheckMixin, corridor_boxes
 from clients.closed_loop.config import DT, STUCK_S, EpisodeConfig, EpisodeResult
-from clients.closed_loop.drivers import Order, relative_pose, tracking_step
+from clients.closed_loop.drivers import MAX_CURVATURE, Order, relative_pose, tracking_step
 from clients.closed_loop.estimation import LAG, EgoEstimator, Estimation
 from clients.closed_loop.failures import rerun_command
 from clients.closed_loop.report import summarize, table_row
@@ -281,14 +281,22 @@ def test_bench_goals_and_sections(tmp_path: Path) -> None:
 
 def test_tracking_executes_the_plans_change_from_the_true_state() -> None:
     """Told a speed 0.5 m/s too high and a pose 0.3 m off, the ego still brakes by the plan's
-    step (-0.6 m/s) from its true 10 m/s and turns by the plan's turn, never by the error."""
+    step (-0.6 m/s) from its true 10 m/s and turns at the plan's curvature for the distance it
+    travels, never by the error; a plan that turns without moving does not turn it."""
     origin = np.array([0.3, 0.0, 0.0])  # where the estimate put it
     row = np.array([0.1, 1.35, 0.0, 0.02, 9.9, -6.0])  # the plan's first row (from 10.5 m/s)
     order = Order(row, origin, speed_step=-0.6)
     x, y, yaw, v = tracking_step(order, np.array([0.0, 0.0, 0.0, 10.0, 0.0]))
     assert v == pytest.approx(9.4)
-    assert yaw == pytest.approx(0.02)
+    assert yaw == pytest.approx(0.02 * 0.97 / 1.05)  # 0.02 rad per 1.05 m of the plan, 0.97 m
     assert x == pytest.approx(0.97, abs=1e-3) and abs(y) < 0.02  # 0.1 s at 9.7 m/s
+    # a first row that turns 0.28 rad over 4 cm (beyond any car's steering) at creeping speed
+    turn = Order(np.array([0.1, 0.34, 0.0, 0.28, 0.3, 0.0]), origin, speed_step=0.0)
+    x, _, yaw, v = tracking_step(turn, np.array([0.0, 0.0, 0.0, 0.4, 0.0]))
+    assert v == pytest.approx(0.4) and x == pytest.approx(0.04, abs=1e-4)
+    assert yaw == pytest.approx(MAX_CURVATURE * 0.04)  # the tightest turn over 4 cm
+    standing = Order(np.array([0.1, 0.3, 0.0, 0.3, 0.0, 0.0]), origin, speed_step=0.0)
+    assert tracking_step(standing, np.zeros(5))[2] == 0.0
     # a stop is never a reversal
     _, _, _, v = tracking_step(Order(row, origin, -2.0), np.array([0.0, 0.0, 0.0, 0.5, 0.0]))
     assert v == 0.0

@@ -197,3 +197,17 @@ def test_a_fast_turn_keeps_feasible_samples() -> None:
     lat = sample_lattice(ctx, 100)
     assert lat.feasible.any()
     assert np.all(lat.feasible == (lat.excess <= 0))
+
+
+def test_a_lane_change_from_standstill_merges_gently() -> None:
+    """Standing two lanes (7 m) from its only route line, along it: the low-speed paths merge
+    over at least four times the lateral distance, never more than ~26 degrees off the line
+    (over the 10 m minimum reach they turned 66 degrees and a closed-loop ego stood across a
+    queue; ``random`` seed 8)."""
+    doc = straight_road(lanes=3, ego_lane=2, ego_speed=0.0)
+    doc["map"]["route"] = [dict(doc["map"]["lanes"][0], speed_limit=13.9)]
+    ctx = DrivingContext.from_request(doc)
+    lat = sample_lattice(ctx, 400)
+    far = np.abs(lat.d_end - ctx.routes[0].origin_frenet[1]) > 5.0
+    assert far.sum() > 50 and lat.feasible[far].any()
+    assert np.abs(lat.yaw[far]).max() < np.arctan(1.875 / 4.0) + 0.02

@@ -300,3 +300,25 @@ def test_a_braking_lead_is_followed_to_where_it_stops() -> None:
     # with the same prediction and a steady history the ego may end closer
     steady = _lead_doc(10.0, 20.0, 6.0)
     assert not _end_gap_ok(steady, stop_x)
+
+
+@pytest.mark.parametrize("speed", [0.5, 3.0, 12.0])
+def test_fallback_stop_starts_along_the_heading_and_merges_into_the_line(speed: float) -> None:
+    """Heading 0.25 rad off its line: the stop's first row turns no more than a car can over
+    the distance it moves (it used to take the line's heading at once: a 0.25 rad jump at any
+    speed), and a stop long enough to need it ends heading along the line."""
+    from riskmap.planner import stopping_trajectory
+
+    doc = straight_road(lanes=1, ego_speed=speed)
+    rows = np.asarray(doc["ego"]["states"], dtype=np.float64)
+    rows[:, 3] = 0.25
+    rows[:, 4:6] = speed * np.array([np.cos(0.25), np.sin(0.25)])
+    doc["ego"]["states"] = rows.tolist()
+    ctx = DrivingContext.from_request(doc)
+    traj = stopping_trajectory(ctx)
+    step = float(np.hypot(traj[0, 1], traj[0, 2]))
+    assert step == pytest.approx(speed * 0.1, abs=0.05)
+    assert abs(traj[0, 3]) <= 0.25 * step + 1e-3  # the ego frame's heading is 0
+    assert np.all(np.diff(traj[:, 4]) <= 1e-9) and np.all(np.diff(traj[:, 1]) >= -1e-9)
+    if speed >= 12.0:  # 27 m travelled: merged into the line's heading
+        assert abs(traj[-1, 3] + 0.25) < 0.05
