@@ -4,8 +4,9 @@
 counts when, after it, the ego is slower than ``STANDSTILL_MPS`` (0.2 m/s) and its path is
 free (:meth:`_CheckMixin._path_free`):
 
-1. the ego is on its route (within ``ON_ROUTE_M`` of the lane chain) and the route goes on at
-   least 5 m past its front bumper;
+1. the ego is on its route (within ``ON_ROUTE_M`` of the lane chain, or ``IN_LANE_M`` of the
+   centreline of any lane of the route's edges) and the route goes on at least 5 m past its
+   front bumper;
 2. the next signalised stop line on the route within ``FREE_LIGHT_M`` (50 m) ahead of the front
    bumper, if any, does not show red or yellow for the ego's movement (now);
 3. the corridor along the lane chain from the front bumper ``FREE_AHEAD_M`` (25 m) on, as wide
@@ -33,6 +34,7 @@ from clients.closed_loop.config import (
     FREE_LIGHT_M,
     FREE_MARGIN_M,
     FREE_PREDICT_S,
+    IN_LANE_M,
     ON_ROUTE_M,
     STANDSTILL_MPS,
     STUCK_S,
@@ -140,7 +142,9 @@ class _CheckMixin:
         if not ls.vehicle.getLaneID(self.ego):
             r.off_road_steps += 1
         s, dist = self.chain.locate(after[:2], self.s_near)
-        self.off_route = dist > ON_ROUTE_M
+        # on the route: near the lane chain, or in any lane of the route's edges (a straight
+        # route on a four-lane road is driven in another lane than the chain's, 6.5 m over)
+        self.off_route = dist > ON_ROUTE_M and self.route_lanes.distance(after[:2]) > IN_LANE_M
         if not self.off_route:
             self.s_near = s
             self.s_best = max(self.s_best, s)

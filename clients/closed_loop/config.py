@@ -21,6 +21,7 @@ TLS_MIN_M, TLS_MAX_M = 20.0, 150.0  # m: the ego's next traffic light is this fa
 EGO_CANDIDATES = 24  # cars whose routes are drawn before the best one is taken
 EGO_ENOUGH = 4  # ... or fewer, once this many offer a route of tier 0
 ON_ROUTE_M = 6.5  # m: farther from the lane chain counts as off the route (two lanes over)
+IN_LANE_M = 2.0  # m: ... unless this near the centreline of another lane of the route's edges
 BOX_CHECK_M = 20.0  # m: objects whose front is this close to the ego's are box-checked
 SELECT_WINDOW_S = 30.0  # s after the warm-up within which an ego must be found
 FALLBACK_DECEL = 3.0  # m/s^2: braking without any plan
@@ -213,7 +214,8 @@ class EpisodeResult:
         yellow_crossings: the same on yellow (not a violation).
         stop_lines_crossed: signalled stop lines crossed in all.
         light_events: ``[t, lane id, state, speed m/s]`` of every crossing.
-        progress_m: distance along the route's lane chain made good (while within 6.5 m of it).
+        progress_m: distance along the route's lane chain made good (while within 6.5 m of it,
+            or 2 m of the centreline of any lane of the route's edges).
         goal_m: distance along the lane chain from the start to the route's end.
         route_completion: ``min(progress_m / goal_m, 1)``; ``route_completed`` when it is 1.
         route_m, route_junctions, route_signals, route_turns: the drawn route
@@ -228,7 +230,8 @@ class EpisodeResult:
             of every stretch over 10 s.
         failure_drawings: the PNGs drawn (``draw_failures``).
         progress_before_collision_m: the same up to the first collision.
-        off_route_steps: steps with the ego more than 6.5 m from the lane chain;
+        off_route_steps: steps with the ego more than 6.5 m from the lane chain and 2 m from
+            every lane of the route's edges;
             ``off_road_steps``: steps where SUMO had the ego on no lane at all.
         mean_speed_mps: mean executed speed.
         mean_abs_jerk, p95_abs_jerk, max_abs_jerk: |second difference of the executed speed| /

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -142,10 +142,29 @@ class RouteLanes:
         diverging: lane id -> edge id of the normal lanes of route edges that do not connect
             into the next route edge (a turn lane the route does not take): usable to pass
             something while the edge's end is still far ahead.
+        seg_a, seg_b: (N, 2) m, the centreline segments of all those lanes (map frame), for
+            :meth:`distance`.
     """
 
     following: set[str]
     diverging: dict[str, str]
+    seg_a: NDArrayF64 = field(default_factory=lambda: np.zeros((0, 2)))
+    seg_b: NDArrayF64 = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def distance(self, xy: NDArrayF64) -> float:
+        """Distance (m) from point ``xy`` (2,) (map frame) to the nearest centreline of a lane of
+        the route's edges (inf without any)."""
+        if len(self.seg_a) == 0:
+            return math.inf
+        ab = self.seg_b - self.seg_a  # (N, 2)
+        t = np.clip(
+            np.einsum("nc,nc->n", xy - self.seg_a, ab)
+            / np.maximum(np.einsum("nc,nc->n", ab, ab), 1e-12),
+            0.0,
+            1.0,
+        )
+        d = xy - (self.seg_a + t[:, None] * ab)
+        return float(np.sqrt(np.min(np.einsum("nc,nc->n", d, d))))
 
     @classmethod
     def build(cls, lanes: dict[str, Lane], route_edges: Sequence[str]) -> RouteLanes:
@@ -164,7 +183,11 @@ class RouteLanes:
                     following.update(x for p in paths for x in p[:-1])
                 else:
                     diverging[lid] = e
-        return cls(following, diverging)
+        lines = [lanes[lid].centerline for lid in sorted(following | set(diverging))]
+        lines = [ln for ln in lines if len(ln) >= 2]
+        seg_a = np.concatenate([ln[:-1] for ln in lines]) if lines else np.zeros((0, 2))
+        seg_b = np.concatenate([ln[1:] for ln in lines]) if lines else np.zeros((0, 2))
+        return cls(following, diverging, seg_a, seg_b)
 
 
 @dataclass

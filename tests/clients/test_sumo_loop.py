@@ -85,6 +85,10 @@ def test_lane_chain_and_route_lanes_follow_the_route() -> None:
     s, d = chain.locate(np.array([30.0, 1.0]), near=25.0)
     assert math.isclose(s, 30.0) and math.isclose(d, 1.0)
     assert np.allclose(chain.points_at(np.array([55.0, 500.0])), [[55.0, 0.0], [160.0, 0.0]])
+    # every lane of the route's edges is on the route (the progress check): A_1, 3.2 m over
+    assert math.isclose(rl.distance(np.array([20.0, 3.5])), 0.3)
+    assert math.isclose(rl.distance(np.array([100.0, -1.5])), 1.5)  # beside B_0
+    assert rl.distance(np.array([56.0, 60.0])) > 4.0  # on C_0, which the route does not take
 
 
 def test_tracker_boxes_from_front_bumpers() -> None:
