@@ -20,7 +20,7 @@ from riskmap.geometry.polyline import resample_polyline
 from riskmap.lattice import sample_lattice, trajectory_lattice
 from riskmap.measurements import Measurements, measure
 from riskmap.model_io import prediction_from_outputs, risk_head_state
-from riskmap.planner import hard_constraints
+from riskmap.planner import hard_constraints, target_speeds
 
 MEAS_KEYS: tuple[str, ...] = ("d_ref", "d_sdf", "d_tl", "p_col", "accel", "yaw_rate", "speed")
 _READER: dict[str, Any] = {}
@@ -52,7 +52,9 @@ def measure_window(job: dict[str, Any]) -> dict[str, Any]:
 
     Returns:
         ``meas`` (S, 30, 7), ``valid`` / ``feasible`` (S,) bool, ``xy`` (S, 30, 2), ``yaw``,
-        ``jerk`` (S, 30), ``v_limit`` (S,) m/s; ``demo_meas`` (30, 7), ``demo_crosses_red``;
+        ``jerk`` (S, 30), ``v_limit`` (S,) m/s, ``v_target`` (S, 30) m/s (the hand-set
+        cost's target, :func:`riskmap.planner.target_speeds`); ``demo_meas`` (30, 7),
+        ``demo_crosses_red``;
         ``truth_boxes`` (Mt, 30, 5) [x, y, yaw, length, width] + ``truth_valid`` (Mt, 30);
         ``routes`` (R, P, 2) + ``route_mask`` (R,); ``ego_size`` (2,); ``state`` (2,)
         [ego speed, route 0 speed limit] m/s.
@@ -100,6 +102,7 @@ def measure_window(job: dict[str, Any]) -> dict[str, Any]:
         "yaw": lat.yaw[:, 1:].astype(np.float32),
         "jerk": lat.jerk[:, 1:].astype(np.float32),
         "v_limit": ctx.route_speed_limits[lat.route_index].astype(np.float32),
+        "v_target": target_speeds(ctx, lat).astype(np.float32),
         "demo_meas": stack_measurements(dm)[0],
         "demo_crosses_red": bool(dm.crosses_red[0]),
         "truth_boxes": out_boxes,

@@ -70,7 +70,8 @@ def lattice_costs(
     for w in range(W):
         m = data["sample_mask"][w]
         meas = measurements_from_array(data["meas"][w, m])
-        vt = data["v_limit"][w, m][:, None]
+        # the planner's target (data written before it existed: the speed limit alone)
+        vt = data["v_target"][w, m] if "v_target" in data else data["v_limit"][w, m][:, None]
         out[w, m] = evaluate_cost(meas, params_of(w), vt).cost
     return out
 

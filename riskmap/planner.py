@@ -30,6 +30,7 @@ from riskmap.lattice import (
 from riskmap.lowspeed import lowspeed_states
 from riskmap.measurements import D_TL_NONE, CollisionSetup, Measurements, measure
 from riskmap.prediction import Prediction, constant_velocity, prediction_document
+from riskmap.situation import CURVE_LATERAL_ACCEL
 from riskmap.types import NDArrayBool, NDArrayF64
 
 P_COL_MAX = 0.5  # samples whose collision probability exceeds this at any step are excluded
@@ -178,6 +179,30 @@ def stopping_trajectory(ctx: DrivingContext, decel: float = FALLBACK_DECEL) -> N
     return np.column_stack((t[1:], x[1:], y[1:], yaw[1:], s_d[1:], s_dd[1:]))
 
 
+def target_speeds(ctx: DrivingContext, lat: Lattice) -> NDArrayF64:
+    """The hand-set cost's target speed ``v_bar`` at every sample point: the sample's route
+    speed limit, or less in a curve, the speed at which the route line's curvature at the
+    point's station gives ``CURVE_LATERAL_ACCEL`` (2.5 m/s^2) of lateral acceleration. With the
+    limit alone a left turn of 25 m radius was entered at 12 m/s (5.6 m/s^2, inside the
+    lattice's hard 6 m/s^2), the samples left the lane as the turn tightened and the ego left its
+    route (closed loop, ``city`` seed 3).
+
+    Args:
+        lat: the lattice (``s`` (S, 31) stations on each sample's route line, ``route_index``).
+
+    Returns:
+        (S, 30) m/s at t = 0.1 ... 3.0 s.
+    """
+    limit = ctx.route_speed_limits[lat.route_index][:, None]  # (S, 1)
+    kappa = np.zeros(lat.s[:, 1:].shape)
+    for r, ref in enumerate(ctx.routes):
+        rows = lat.route_index == r
+        if rows.any():
+            kappa[rows] = np.abs(ref.interpolate(lat.s[rows, 1:])[3])
+    curve = np.sqrt(CURVE_LATERAL_ACCEL / np.maximum(kappa, 1e-9))
+    return np.minimum(limit, curve)
+
+
 def plan(
     ctx: DrivingContext,
     prediction: Prediction | None = None,
@@ -202,7 +227,7 @@ def plan(
     t1 = time.perf_counter()
     m = measure(ctx, lat, pred)
     t2 = time.perf_counter()
-    v_target = ctx.route_speed_limits[lat.route_index][:, None]
+    v_target = target_speeds(ctx, lat)
     costs = evaluate_cost(m, params, v_target)
     valid, exclusions = hard_constraints(lat, m)
     bad = ~np.isfinite(costs.cost)
@@ -302,7 +327,7 @@ def plan_trajectory(
     t1 = time.perf_counter()
     m = measure(ctx, lat, pred, collision=False)
     t2 = time.perf_counter()
-    v_target = ctx.route_speed_limits[lat.route_index][:, None]
+    v_target = target_speeds(ctx, lat)
     costs = evaluate_cost(m, params, v_target)  # the bound: P_col = 0
     bound = costs.cost
     valid, _ = hard_constraints(lat, m)
