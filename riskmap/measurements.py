@@ -120,22 +120,38 @@ class Measurements:
 
 
 # --------------------------------------------------------------------------------------------
-def reference_distance(ctx: DrivingContext, lat: Lattice) -> NDArrayF64:
+def reference_distance(
+    ctx: DrivingContext, lat: Lattice, rows: NDArrayInt | None = None
+) -> NDArrayF64:
     """d_ref (S, T): distance of each sample point to the closest route centreline, m.
 
     On its own line a sample's distance is its Frenet offset |d|. For every other line the point
     is projected by Newton steps starting from the arc length it would have if the lines were
     parallel (the other line's start arc length plus the distance travelled), which is exact
-    for the usual neighbouring lanes and a local projection otherwise.
+    for the usual neighbouring lanes and a local projection otherwise. ``rows`` (R,): only
+    these samples are projected onto the other lines (the others keep |d|); a sample's value
+    does not depend on which others are measured.
     """
-    xy = lat.xy[:, 1:]
     best = np.abs(lat.d[:, 1:])
     if len(ctx.routes) == 1:
         return best
+    if rows is None or len(rows) == lat.count:
+        return _other_lines(ctx, lat.xy, lat.s, lat.route_index, best)
+    r = np.asarray(rows, dtype=np.int64)
+    best[r] = _other_lines(ctx, lat.xy[r], lat.s[r], lat.route_index[r], best[r])
+    return best
+
+
+def _other_lines(
+    ctx: DrivingContext, xy_all: NDArrayF64, s_all: NDArrayF64, route: NDArrayInt, best: NDArrayF64
+) -> NDArrayF64:
+    """:func:`reference_distance` of samples at ``xy_all`` (R, T + 1, 2), arc lengths ``s_all``
+    (R, T + 1) on their lines ``route`` (R,): ``best`` (R, T), their |d|, lowered in place to
+    the distance to every other route line, and returned."""
     ext = _kernels.compiled()
     if ext is not None:
-        route = np.ascontiguousarray(lat.route_index, np.int64)
-        xy_all, s_all = np.ascontiguousarray(lat.xy), np.ascontiguousarray(lat.s)
+        route = np.ascontiguousarray(route, np.int64)
+        xy_all, s_all = np.ascontiguousarray(xy_all), np.ascontiguousarray(s_all)
         for q, ref in enumerate(ctx.routes):
             ext.reference_distance_line(
                 np.ascontiguousarray(ref.xy), np.ascontiguousarray(ref.heading),
@@ -143,9 +159,10 @@ def reference_distance(ctx: DrivingContext, lat: Lattice) -> NDArrayF64:
                 ref.origin_frenet[0], q, 2,
             )  # fmt: skip
         return best
-    travelled = lat.s[:, 1:] - lat.s[:, :1]
+    xy = xy_all[:, 1:]
+    travelled = s_all[:, 1:] - s_all[:, :1]
     for q, ref in enumerate(ctx.routes):
-        rows = np.flatnonzero(lat.route_index != q)
+        rows = np.flatnonzero(route != q)
         s0_q, _ = ref.origin_frenet
         _, d_q = ref.refine(xy[rows], s0_q + travelled[rows], iterations=2)
         best[rows] = np.minimum(best[rows], np.abs(d_q))
@@ -965,19 +982,29 @@ def measure(
     pred: Prediction,
     evaluate: NDArrayBool | None = None,
     collision: bool = True,
+    only_evaluated: bool = False,
 ) -> Measurements:
     """All raw measurements of a lattice (points t = 0.1 ... 3.0).
 
     ``evaluate`` (S,) bool: the samples whose obstacle distance and collision probability are
     computed (default: the feasible ones; the others read ``D_SDF_MAX`` and 0). ``collision``
     False leaves P_col at 0 everywhere (the lazy selection integrates it where it matters:
-    :func:`riskmap.planner.plan_trajectory`).
+    :func:`riskmap.planner.plan_trajectory`). ``only_evaluated``: the other samples are not
+    measured at all (d_ref reads their |d|, d_tl ``D_TL_NONE``, crosses_red False): for
+    callers that never use them (a sample's values do not depend on which others are
+    measured).
     """
-    xy, yaw = lat.xy[:, 1:], lat.yaw[:, 1:]
-    skip = ~(lat.feasible if evaluate is None else np.asarray(evaluate, dtype=bool))
-    d_tl, crosses = light_distance(ctx, xy, yaw, lat.v[:, 1:])
+    xy, yaw, v = lat.xy[:, 1:], lat.yaw[:, 1:], lat.v[:, 1:]
+    live = lat.feasible if evaluate is None else np.asarray(evaluate, dtype=bool)
+    skip = ~live
+    rows = np.flatnonzero(live) if only_evaluated and not np.all(live) else None
+    if rows is None:
+        d_tl, crosses = light_distance(ctx, xy, yaw, v)
+    else:
+        d_tl, crosses = np.full(yaw.shape, D_TL_NONE), np.zeros(lat.count, dtype=bool)
+        d_tl[rows], crosses[rows] = light_distance(ctx, xy[rows], yaw[rows], v[rows])
     return Measurements(
-        d_ref=reference_distance(ctx, lat),
+        d_ref=reference_distance(ctx, lat, rows),
         d_sdf=obstacle_distance(ctx, xy, yaw, skip=skip),
         d_tl=d_tl,
         p_col=(

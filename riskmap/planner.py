@@ -31,7 +31,7 @@ from riskmap.lattice import (
 )
 from riskmap.measurements import D_TL_NONE, CollisionSetup, Measurements, measure
 from riskmap.prediction import Prediction, constant_velocity, prediction_document
-from riskmap.types import NDArrayBool, NDArrayF64
+from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
 P_COL_MAX = 0.5  # samples whose collision probability exceeds this at any step are excluded
 FALLBACK_DECEL = 3.0  # m/s^2, comfortable stop
@@ -265,6 +265,29 @@ def plan(
     )
 
 
+def _costs_of(
+    m: Measurements,
+    params: CostParams,
+    v_target: NDArrayF64,
+    rows: NDArrayInt,
+    count: int | None = None,
+) -> CostBreakdown:
+    """:func:`evaluate_cost` of samples ``rows`` (R,) only (v_target (S, 1) per sample): (R,)
+    arrays, or, given ``count`` S, (S,) arrays holding them at ``rows`` and NaN elsewhere
+    (a sample's cost does not depend on which others are evaluated)."""
+    if count is not None and len(rows) == count:
+        return evaluate_cost(m, params, v_target)
+    part = evaluate_cost(m.take(rows), params, v_target[rows])
+    if count is None:
+        return part
+    out = {}
+    for name in part.__dataclass_fields__:
+        v = getattr(part, name)
+        out[name] = np.full((count, *v.shape[1:]), np.nan)
+        out[name][rows] = v
+    return CostBreakdown(**out)
+
+
 LAZY_FIRST_BATCH = 16  # samples integrated in the lazy selection's first round
 LAZY_GROWTH = 1.5  # each later round integrates this many times as many
 
@@ -291,10 +314,13 @@ def plan_trajectory(
     cost less than the estimate that stopped the search). A sample's P_col and cost do not
     depend on which other samples are evaluated, so the choice is argmin's in :func:`plan`.
     Where no evaluated sample is valid (or the proof fails), or a weight w_col is negative,
-    :func:`plan` answers (its fallbacks need every sample measured). In the result only the
-    evaluated samples (``valid``, and the rows of ``measurements.p_col`` and ``costs``) carry
-    full values; the others keep their bound and P_col 0, and ``exclusions`` counts among the
-    evaluated ones for the collision reason.
+    :func:`plan` answers (its fallbacks need every sample measured). Samples outside the
+    kinematic limits can win only there, so they are not measured here (``measure``'s
+    ``only_evaluated``; their ``costs`` are NaN), and where no agent comes near the samples
+    (no :class:`CollisionSetup`) P_col is 0 everywhere and the bound is the cost: no rounds. In
+    the result only the evaluated samples (``valid``, and the rows of ``measurements.p_col``
+    and ``costs``) carry full values; the other feasible ones keep their bound and P_col 0, and
+    ``exclusions`` counts among the evaluated ones for the collision reason.
     """
     pred = prediction if prediction is not None else constant_velocity(ctx)
     params = params or default_params()
@@ -304,15 +330,40 @@ def plan_trajectory(
     pred.check()
     lat = sample_lattice(ctx, num_samples, lattice_config)
     t1 = time.perf_counter()
-    m = measure(ctx, lat, pred, collision=False)
+    # infeasible samples are never chosen here (plan's fallbacks measure them): not measured
+    m = measure(ctx, lat, pred, collision=False, only_evaluated=True)
     t2 = time.perf_counter()
     v_target = ctx.route_speed_limits[lat.route_index][:, None]
-    costs = evaluate_cost(m, params, v_target)  # the bound: P_col = 0
+    live = np.flatnonzero(lat.feasible)
+    costs = _costs_of(m, params, v_target, live, lat.count)  # the bound: P_col = 0
     bound = costs.cost
-    valid, _ = hard_constraints(lat, m)
+    valid, exclusions = hard_constraints(lat, m)
     cand = np.flatnonzero(valid & np.isfinite(bound))
-    order = cand[np.argsort(bound[cand], kind="stable")]
     setup = CollisionSetup.build(ctx, pred, lat, lat.feasible)  # measure()'s pre-gate box
+    if setup is None:  # no agent near: P_col is 0 everywhere, the bound is the cost
+        if not len(cand):
+            return plan(ctx, pred, params, num_samples, lattice_config)
+        best = int(cand[np.argmin(bound[cand])])  # lowest index among ties, as plan's argmin
+        t3 = time.perf_counter()
+        return PlanResult(
+            lattice=lat,
+            measurements=m,
+            costs=costs,
+            valid=valid & np.isfinite(bound),
+            selected_index=best,
+            status="ok",
+            trajectory=np.column_stack(
+                (T_GRID[1:], lat.xy[best, 1:], lat.yaw[best, 1:], lat.v[best, 1:], lat.a[best, 1:])
+            ),
+            exclusions=exclusions,
+            timing_ms={
+                "lattice": (t1 - t0) * 1e3,
+                "measurements": (t2 - t1) * 1e3,
+                "cost": (t3 - t2) * 1e3,
+                "evaluated": 0.0,
+            },
+        )
+    order = cand[np.argsort(bound[cand], kind="stable")]
     w_col = params.per_step()[2]
     # the rounds estimate a sample's cost as bound + mean(w_col P_col); evaluated in another
     # order it is off by rounding only, far below 1e-9 of the magnitudes summed
@@ -339,7 +390,7 @@ def plan_trajectory(
             best_hi = min(best_hi, float(high[ok].min()))
     # the exact costs of the evaluated samples; no other sample can cost less than best_hi
     rows = np.flatnonzero(evaluated)
-    part = evaluate_cost(m.take(rows), params, v_target[rows])
+    part = _costs_of(m, params, v_target, rows)
     for name in costs.__dataclass_fields__:
         getattr(costs, name)[rows] = getattr(part, name)
     valid, exclusions = hard_constraints(lat, m)
