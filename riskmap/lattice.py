@@ -169,8 +169,28 @@ def poly_eval(coef: NDArrayF64, t: NDArrayF64) -> tuple[NDArrayF64, NDArrayF64, 
     return x, xd, xdd
 
 
+LateralBasis = tuple[NDArrayF64, NDArrayInt, NDArrayF64, NDArrayBool]
+
+
+def lateral_basis(t_end: NDArrayF64) -> LateralBasis:
+    """What :func:`lateral_profiles` needs of the end times ``t_end`` (n_long,) s, the same for
+    every line: the distinct end times (n_ends,), which of them each profile has (n_long,),
+    the powers 0..5 of min(t, end) (n_ends, 31, 6) and where t is past the end
+    (n_ends, 1, 31)."""
+    ends, which = np.unique(t_end, return_inverse=True)
+    t = np.minimum(T_GRID[None, :], ends[:, None])  # (n_ends, 31)
+    tp = t[..., None] ** np.arange(6)  # (n_ends, 31, 6)
+    held = (ends[:, None] < T_GRID[None, :])[:, None, :]  # (n_ends, 1, 31)
+    return ends, which, tp, held
+
+
 def lateral_profiles(
-    d0: float, d0_dot: float, d0_ddot: float, offsets: NDArrayF64, t_end: NDArrayF64
+    d0: float,
+    d0_dot: float,
+    d0_ddot: float,
+    offsets: NDArrayF64,
+    t_end: NDArrayF64,
+    basis: LateralBasis | None = None,
 ) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
     """Lateral quintics for every (offset i, longitudinal profile j), m, m/s, m/s^2.
 
@@ -178,18 +198,16 @@ def lateral_profiles(
     time for stopping profiles) and then holds, so a stopped car does not slide sideways.
 
     Args:
-        offsets: (n_d,) end offsets; t_end: (n_long,) end times (s).
+        offsets: (n_d,) end offsets; t_end: (n_long,) end times (s); basis:
+            :func:`lateral_basis` of ``t_end`` where the caller has it (several lines).
 
     Returns:
         d, d_dot, d_ddot, each (n_d, n_long, 31) on ``T_GRID``.
     """
-    ends, which = np.unique(t_end, return_inverse=True)
+    ends, which, tp, held = lateral_basis(t_end) if basis is None else basis
     # one quintic family per distinct end time: coefficients (n_ends, n_d, 6)
     coef = quintic_coefficients(d0, d0_dot, d0_ddot, offsets[None, :], ends[:, None])
-    t = np.minimum(T_GRID[None, :], ends[:, None])  # (n_ends, 31)
-    tp = t[..., None] ** np.arange(6)  # (n_ends, 31, 6)
     k = np.arange(6)
-    held = (ends[:, None] < T_GRID[None, :])[:, None, :]  # (n_ends, 1, 31)
     x = np.einsum("etk,edk->edt", tp, coef)
     xd = np.where(held, 0.0, np.einsum("etk,edk->edt", tp[..., :5], coef[..., 1:] * k[1:]))
     xdd = np.einsum("etk,edk->edt", tp[..., :4], coef[..., 2:] * (k[2:] * (k[2:] - 1)))
@@ -232,8 +250,7 @@ def frenet_start(
         s0, s0_dot, s0_ddot, d0, d0_dot, d0_ddot (m, m/s, m/s^2).
     """
     s0, d0 = ref.origin_frenet
-    _, _, h, k = ref.interpolate(np.array([s0]))
-    th, kr = float(h[0]), float(k[0])
+    _, _, th, kr = ref.origin_state
     one = max(1.0 - kr * d0, 0.2)
     dth = -th  # ego yaw is 0 in its own frame
     s_dot = speed * math.cos(dth) / one
@@ -379,9 +396,7 @@ def sample_lattice(
 def heading_offset(ref: ReferenceLine) -> float:
     """|angle| between the ego's heading (+x of the ego frame) and ``ref`` at the ego's
     projection onto it, rad."""
-    s0, _ = ref.origin_frenet
-    _, _, th, _ = ref.interpolate(np.array([s0]))
-    return float(abs(wrap_angle(th[0])))
+    return float(abs(wrap_angle(ref.origin_state[2])))
 
 
 def _merge_lines(parts: list[Lattice], lines: list[list[int]], per_line: int) -> Lattice:
@@ -460,13 +475,14 @@ def _frenet_lattice(
     lon_prof = np.empty((3, R, n_long, m))  # s, s_dot, s_ddot
     ref_state = np.empty((4, R, n_long, m))  # x_r, y_r, heading, curvature
     offs_all = np.empty((R, n_d))
+    basis = lateral_basis(t_lat)
     for r, ref in enumerate(refs):
         s0, sd0, sdd0, d0, dd0, ddd0 = frenet_start(ref, v0, a0, ctx.ego_yaw_rate)
         offs = offsets.copy()
         if abs(d0) <= cfg.lateral_range:  # keeping the current offset is always a sample
             offs[np.argmin(np.abs(offs - d0))] = d0
         offs_all[r] = offs
-        lat_prof[:, r] = lateral_profiles(d0, dd0, ddd0, offs, t_lat)  # (n_d, n_long, 31)
+        lat_prof[:, r] = lateral_profiles(d0, dd0, ddd0, offs, t_lat, basis)  # (n_d, n_long, 31)
         lon_prof[:, r] = _longitudinal(s0, sd0, sdd0, v_end, t_end, tp, held, run_on)
         # the reference line is read once per longitudinal profile (s does not depend on i)
         ref_state[:, r] = ref.interpolate(lon_prof[0, r])  # (n_long, 31)

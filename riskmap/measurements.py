@@ -694,14 +694,15 @@ class CollisionSetup:
         reach_geom = np.hypot(*ego_half) + np.hypot(agent_half[:, 0], agent_half[:, 1])  # (N,)
         # mixture-level bounding circle per (agent, step)
         centre = np.einsum("nm,nmtk->ntk", pred.probs, pred.mu)  # (N, T, 2)
-        spread = np.linalg.norm(pred.mu - centre[:, None], axis=-1) + GATE_SIGMAS * pred.sigma.max(
-            -1
-        )
+        # |mu - centre| + GATE_SIGMAS * max(sigma_x, sigma_y), (N, M, T) (the norm and the max
+        # over 2 components written out: numpy's reductions over a length-2 axis are slow)
+        off = pred.mu - centre[:, None]
+        spread = np.sqrt(off[..., 0] * off[..., 0] + off[..., 1] * off[..., 1])
+        spread += GATE_SIGMAS * np.maximum(pred.sigma[..., 0], pred.sigma[..., 1])
         gate = reach_geom[:, None] + spread.max(axis=1)  # (N, T)
         # coarse test against the bounding box of all samples at each step (T, 2)
-        where = np.asarray(box, dtype=bool)[:, None, None]
-        lo = np.min(xy, axis=0, where=where, initial=np.inf)
-        hi = np.max(xy, axis=0, where=where, initial=-np.inf)
+        inside = xy[np.asarray(box, dtype=bool)]  # (B, T, 2), B >= 1
+        lo, hi = inside.min(axis=0), inside.max(axis=0)
         near_box = np.all(
             (centre > lo[None] - gate[..., None]) & (centre < hi[None] + gate[..., None]), axis=-1
         )  # (N, T)

@@ -184,6 +184,13 @@ class ReferenceLine:
         s, d = self.project_brute(np.zeros((1, 2)))
         return float(s[0]), float(d[0])
 
+    @functools.cached_property
+    def origin_state(self) -> tuple[float, float, float, float]:
+        """x, y (m), heading (rad) and curvature (1/m) of the line at the arc length of
+        :attr:`origin_frenet` (:meth:`interpolate` there; read several times per cycle)."""
+        x, y, h, k = self.interpolate(np.array([self.origin_frenet[0]]))
+        return float(x[0]), float(y[0]), float(h[0]), float(k[0])
+
     @property
     def length(self) -> float:
         return float((len(self.xy) - 1) * self.spacing)
