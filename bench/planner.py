@@ -38,7 +38,9 @@ Threads: ``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS`` and ``MKL_NUM_THREADS`` a
 ``os.environ`` below, before numpy is imported (the BLAS / OpenMP pools read them when they
 load), so every number is single-threaded; the output records whether threadpoolctl (if
 installed) sees one thread per pool. The garbage collector stays enabled (as in the service);
-it is run once before each configuration's timed loop.
+it is run once before each configuration's timed loop. glibc's malloc thresholds are set as the
+service sets them (:func:`riskmap.allocator.tune_malloc`; ``RISKMAP_MALLOC_TUNE=0`` keeps the
+defaults, under which the agent-free rows, run first, page-fault their arrays in every plan).
 """
 
 from __future__ import annotations
@@ -67,6 +69,7 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 
 from riskmap import _kernels  # noqa: E402
+from riskmap.allocator import tune_malloc  # noqa: E402
 from riskmap.context import HISTORY_T, DrivingContext  # noqa: E402
 from riskmap.contract import AGENT_TYPES, AgentType  # noqa: E402
 from riskmap.planner import PlanResult, plan, plan_trajectory  # noqa: E402
@@ -1038,6 +1041,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    malloc = tune_malloc()  # as the service does at start-up (riskmap.allocator)
+    print(f"malloc: {malloc}")
     runs = args.runs or (QUICK_RUNS if args.quick else DEFAULT_RUNS)
     out_path = args.out or (QUICK_OUT if args.quick else DEFAULT_OUT)
     threads = thread_report()
@@ -1104,6 +1109,7 @@ def main(argv: list[str] | None = None) -> int:
             "mode_probs": MODE_PROBS.tolist(),
             "threads": threads,
             "gc": "enabled; collected before each row's timed loop",
+            "malloc": malloc,
             "timed": "plan / plan_trajectory(ctx, prediction, None, num_samples); context row: "
             "DrivingContext.from_request(doc) (validation + context building)",
             "scenes": scenes_info,

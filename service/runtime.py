@@ -32,6 +32,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from riskmap import _kernels
+from riskmap.allocator import tune_malloc
 from riskmap.context import DrivingContext
 from riskmap.contract import RISK_COMPONENTS
 from riskmap.cost import CHANNELS, CostParams, default_params
@@ -539,6 +540,7 @@ class PlanningRuntime:
         k = _kernels.status()
         log = logger.info if k["backend"] != "numpy" else logger.warning
         log("planner kernels: %s (%s)", k["backend"], k["reason"])
+        logger.info("malloc: %s", tune_malloc())  # the planner's arrays stay mapped
 
     def warm_up(self) -> None:
         """Run ``warmup_runs`` real plans (both encodings) and then mark the runtime ready.
