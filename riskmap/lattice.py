@@ -109,17 +109,22 @@ class Lattice:
 # Closed forms
 # --------------------------------------------------------------------------------------------
 def quintic_coefficients(
-    x0: float, v0: float, a0: float, x_end: NDArrayF64, T: float | NDArrayF64
+    x0: float | NDArrayF64,
+    v0: float | NDArrayF64,
+    a0: float | NDArrayF64,
+    x_end: NDArrayF64,
+    T: float | NDArrayF64,
 ) -> NDArrayF64:
     """Quintic x(t) = sum c_i t^i from (x0, v0, a0) at 0 to (x_end, 0, 0) at T.
 
     Args:
+        x0, v0, a0: the start (scalars, or arrays broadcasting with ``x_end`` and T);
         x_end: (n,) end positions; T: end time (s), a scalar or an array broadcasting with
             ``x_end`` (e.g. (k, 1) for k end times).
 
     Returns:
-        (..., 6) coefficients c0..c5, ``...`` the broadcast shape of x_end and T ((n,) for a
-        scalar T).
+        (..., 6) coefficients c0..c5, ``...`` the broadcast shape of the start, x_end and T
+        ((n,) for scalars).
     """
     x_end = np.asarray(x_end, dtype=np.float64)
     T = np.asarray(T, dtype=np.float64)
@@ -138,12 +143,20 @@ def quintic_coefficients(
 
 
 def quartic_coefficients(
-    x0: float, v0: float, a0: float, v_end: NDArrayF64, T: NDArrayF64
+    x0: float | NDArrayF64,
+    v0: float | NDArrayF64,
+    a0: float | NDArrayF64,
+    v_end: NDArrayF64,
+    T: NDArrayF64,
 ) -> NDArrayF64:
     """Quartic x(t) = sum c_i t^i from (x0, v0, a0) at 0 to speed v_end, acceleration 0 at T.
 
     Args:
-        v_end: (n,) end speeds; T: (n,) end times (s). Returns: (n, 5) coefficients c0..c4.
+        x0, v0, a0: the start (scalars, or arrays broadcasting with ``v_end``, e.g. (R, 1)
+            for R starts); v_end: (n,) end speeds; T: (n,) end times (s).
+
+    Returns:
+        (..., n, 5) coefficients c0..c4 ((n, 5) for scalar starts).
     """
     v_end = np.asarray(v_end, dtype=np.float64)
     T = np.broadcast_to(np.asarray(T, dtype=np.float64), v_end.shape)
@@ -152,8 +165,9 @@ def quartic_coefficients(
     r2 = -(2 * c2)  # = 6 c3 T + 12 c4 T^2
     c3 = (3 * r1 - r2 * T) / (3 * T**2)
     c4 = (r2 * T - 2 * r1) / (4 * T**3)
-    n = len(v_end)
-    return np.stack((np.full(n, c0), np.full(n, c1), np.full(n, c2), c3, c4), axis=-1)
+    c3, c4 = np.broadcast_arrays(c3, c4)
+    known = [np.full(c3.shape, c) for c in (c0, c1, c2)]
+    return np.stack((*known, c3, c4), axis=-1)
 
 
 def poly_eval(coef: NDArrayF64, t: NDArrayF64) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
@@ -214,6 +228,25 @@ def lateral_profiles(
     xdd = np.where(held, 0.0, xdd)
     d, d_dot, d_ddot = (v[which].transpose(1, 0, 2) for v in (x, xd, xdd))
     return d, d_dot, d_ddot
+
+
+def _lateral_lines(start: NDArrayF64, offsets: NDArrayF64, basis: LateralBasis) -> NDArrayF64:
+    """:func:`lateral_profiles` of R lines at once (the same operations, bit for bit): lateral
+    starts ``start`` (R, 3) [d0, d0_dot, d0_ddot], end offsets (R, n_d), ``basis`` of the end
+    times. Returns (3, R, n_d, n_long, 31) [d, d_dot, d_ddot]."""
+    ends, which, tp, held = basis
+    d0, dd0, ddd0 = (start[:, i, None, None] for i in range(3))  # (R, 1, 1)
+    coef = quintic_coefficients(d0, dd0, ddd0, offsets[:, None, :], ends[None, :, None])
+    k = np.arange(6)  # coef: (R, n_ends, n_d, 6)
+    x = np.einsum("etk,redk->redt", tp, coef)
+    xd = np.where(held, 0.0, np.einsum("etk,redk->redt", tp[..., :5], coef[..., 1:] * k[1:]))
+    xdd = np.einsum("etk,redk->redt", tp[..., :4], coef[..., 2:] * (k[2:] * (k[2:] - 1)))
+    xdd = np.where(held, 0.0, xdd)
+    R, n_d, n_long = offsets.shape[0], offsets.shape[1], len(which)
+    out = np.empty((3, R, n_d, n_long, T_GRID.size))  # C-contiguous, as the kernel reads it
+    for i, v in enumerate((x, xd, xdd)):
+        out[i] = v[:, which].transpose(0, 2, 1, 3)
+    return out
 
 
 def grid_sizes(num_samples: int, num_routes: int, cfg: LatticeConfig) -> tuple[int, int]:
@@ -471,19 +504,22 @@ def _frenet_lattice(
     # per line: the Frenet profiles and the reference state along s (R, [n_d,] n_long, 31);
     # everything after is elementwise and runs over all lines at once
     R, m = len(refs), len(t)
-    lat_prof = np.empty((3, R, n_d, n_long, m))  # d, d_dot, d_ddot
-    lon_prof = np.empty((3, R, n_long, m))  # s, s_dot, s_ddot
     ref_state = np.empty((4, R, n_long, m))  # x_r, y_r, heading, curvature
     offs_all = np.empty((R, n_d))
-    basis = lateral_basis(t_lat)
+    start = np.empty((R, 6))  # s0, s0', s0'', d0, d0', d0'' per line
     for r, ref in enumerate(refs):
-        s0, sd0, sdd0, d0, dd0, ddd0 = frenet_start(ref, v0, a0, ctx.ego_yaw_rate)
+        start[r] = frenet_start(ref, v0, a0, ctx.ego_yaw_rate)
+        d0 = start[r, 3]
         offs = offsets.copy()
         if abs(d0) <= cfg.lateral_range:  # keeping the current offset is always a sample
             offs[np.argmin(np.abs(offs - d0))] = d0
         offs_all[r] = offs
-        lat_prof[:, r] = lateral_profiles(d0, dd0, ddd0, offs, t_lat, basis)  # (n_d, n_long, 31)
-        lon_prof[:, r] = _longitudinal(s0, sd0, sdd0, v_end, t_end, tp, held, run_on)
+    # the profiles of all lines at once: the same operations as line by line, bit for bit
+    lat_prof = _lateral_lines(start[:, 3:], offs_all, lateral_basis(t_lat))  # (3, R, n_d, ...)
+    lon_prof = _longitudinal(
+        start[:, 0, None], start[:, 1, None], start[:, 2, None], v_end, t_end, tp, held, run_on
+    )  # (3, R, n_long, 31)
+    for r, ref in enumerate(refs):
         # the reference line is read once per longitudinal profile (s does not depend on i)
         ref_state[:, r] = ref.interpolate(lon_prof[0, r])  # (n_long, 31)
     # all pairs (line r, lateral i, longitudinal j): (R, n_d, n_long, 31), flattened to
@@ -550,9 +586,9 @@ def _sample_labels(
 
 
 def _longitudinal(
-    s0: float,
-    v0: float,
-    a0: float,
+    s0: float | NDArrayF64,
+    v0: float | NDArrayF64,
+    a0: float | NDArrayF64,
     v_end: NDArrayF64,
     t_end: NDArrayF64,
     tp: NDArrayF64,
@@ -560,14 +596,15 @@ def _longitudinal(
     run_on: NDArrayF64,
 ) -> NDArrayF64:
     """Quartic longitudinal profiles from (s0, v0, a0) to (v_end, 0) at t_end, then held at
-    v_end: (3, n_long, 31) [s, s_dot, s_ddot] on ``T_GRID`` (m, m/s, m/s^2). ``tp`` (n_long,
-    31, 5) are the powers of min(t, t_end), ``held`` (n_long, 31) where t > t_end, ``run_on``
-    (n_long, 31) the distance covered at v_end since t_end."""
+    v_end: (3, n_long, 31) [s, s_dot, s_ddot] on ``T_GRID`` (m, m/s, m/s^2); for R starts at
+    once (``s0``, ``v0``, ``a0`` (R, 1), the same operations bit for bit) (3, R, n_long, 31).
+    ``tp`` (n_long, 31, 5) are the powers of min(t, t_end), ``held`` (n_long, 31) where
+    t > t_end, ``run_on`` (n_long, 31) the distance covered at v_end since t_end."""
     powers = np.arange(5)
-    lon = quartic_coefficients(s0, v0, a0, v_end, t_end)
-    s = np.einsum("lmk,lk->lm", tp, lon) + run_on
-    s_d = np.einsum("lmk,lk->lm", tp[..., :4], lon[:, 1:] * powers[1:])
-    s_dd = np.einsum("lmk,lk->lm", tp[..., :3], lon[:, 2:] * powers[2:] * (powers[2:] - 1))
+    lon = quartic_coefficients(s0, v0, a0, v_end, t_end)  # ([R,] n_long, 5)
+    s = np.einsum("lmk,...lk->...lm", tp, lon) + run_on
+    s_d = np.einsum("lmk,...lk->...lm", tp[..., :4], lon[..., 1:] * powers[1:])
+    s_dd = np.einsum("lmk,...lk->...lm", tp[..., :3], lon[..., 2:] * powers[2:] * (powers[2:] - 1))
     return np.stack((s, np.where(held, v_end[:, None], s_d), np.where(held, 0.0, s_dd)))
 
 
