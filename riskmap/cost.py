@@ -115,7 +115,9 @@ def evaluate_cost(m: Measurements, params: CostParams, v_target: NDArrayF64) -> 
         ch = beta.T[None] * np.exp(np.minimum(lam.T[None] * d, EXP_CLAMP))
     col = w_col[None] * m.p_col
     channel = np.concatenate((ch, col[..., None]), axis=-1)  # (S, T, 4)
-    point_risk = channel.sum(axis=-1)
+    # channel.sum(axis=-1) written out in its order (numpy's reduction over a length-4 axis is
+    # slow; the same sums bit for bit)
+    point_risk = ((ch[..., 0] + ch[..., 1]) + ch[..., 2]) + col
     components = channel.mean(axis=1)
     risk = point_risk.mean(axis=1)
     w_acc, w_yaw = np.asarray(params.w_smooth, float)
