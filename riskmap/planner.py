@@ -17,6 +17,7 @@ import numpy as np
 from riskmap.context import ContextLimits, DrivingContext
 from riskmap.contract import RISK_COMPONENTS, PlanRequest, parse_request
 from riskmap.cost import CostBreakdown, CostParams, default_params, evaluate_cost
+from riskmap.geometry.polyline import ReferenceLine
 from riskmap.geometry.se2 import wrap_angle
 from riskmap.lattice import (
     DT,
@@ -179,13 +180,30 @@ def stopping_trajectory(ctx: DrivingContext, decel: float = FALLBACK_DECEL) -> N
     return np.column_stack((t[1:], x[1:], y[1:], yaw[1:], s_d[1:], s_dd[1:]))
 
 
+CURVE_PREVIEW_DECEL = 2.0  # m/s^2: the target speed falls towards a curve ahead at this rate
+
+
+def curve_speed_envelope(ref: ReferenceLine) -> NDArrayF64:
+    """(P,) m/s at the line's points (station ``i * ref.spacing``): the highest speed from which
+    a stop-free deceleration of ``CURVE_PREVIEW_DECEL`` reaches every later point no faster than
+    its curve speed ``sqrt(CURVE_LATERAL_ACCEL / |curvature|)``:
+    ``v(s)^2 = min over s' >= s of (v_curve(s')^2 + 2 D (s' - s))``, a reverse running minimum.
+    """
+    s = np.arange(len(ref.curvature)) * ref.spacing
+    v2 = CURVE_LATERAL_ACCEL / np.maximum(np.abs(ref.curvature), 1e-9)  # (P,) m^2/s^2
+    ahead = np.minimum.accumulate((v2 + 2.0 * CURVE_PREVIEW_DECEL * s)[::-1])[::-1]
+    return np.sqrt(np.maximum(ahead - 2.0 * CURVE_PREVIEW_DECEL * s, 0.0))
+
+
 def target_speeds(ctx: DrivingContext, lat: Lattice) -> NDArrayF64:
     """The hand-set cost's target speed ``v_bar`` at every sample point: the sample's route
-    speed limit, or less in a curve, the speed at which the route line's curvature at the
-    point's station gives ``CURVE_LATERAL_ACCEL`` (2.5 m/s^2) of lateral acceleration. With the
-    limit alone a left turn of 25 m radius was entered at 12 m/s (5.6 m/s^2, inside the
-    lattice's hard 6 m/s^2), the samples left the lane as the turn tightened and the ego left its
-    route (closed loop, ``city`` seed 3).
+    speed limit, or less before and in a curve of its route line (:func:`curve_speed_envelope`
+    at the point's station: the curve speed at ``CURVE_LATERAL_ACCEL``, 2.5 m/s^2 of lateral
+    acceleration, and falling towards a curve ahead at ``CURVE_PREVIEW_DECEL``, 2 m/s^2, so the
+    slowing starts before the curve is inside the 3 s horizon). With the limit alone a left turn
+    of 25 m radius was entered at 12-13 m/s (5.6-7 m/s^2 against the lattice's hard 6 m/s^2), 93
+    of 100 samples were infeasible, the rest left the lane as the turn tightened and the ego left
+    its route (closed loop, ``city`` seed 3).
 
     Args:
         lat: the lattice (``s`` (S, 31) stations on each sample's route line, ``route_index``).
@@ -194,13 +212,13 @@ def target_speeds(ctx: DrivingContext, lat: Lattice) -> NDArrayF64:
         (S, 30) m/s at t = 0.1 ... 3.0 s.
     """
     limit = ctx.route_speed_limits[lat.route_index][:, None]  # (S, 1)
-    kappa = np.zeros(lat.s[:, 1:].shape)
+    out = np.empty(lat.s[:, 1:].shape)
     for r, ref in enumerate(ctx.routes):
         rows = lat.route_index == r
         if rows.any():
-            kappa[rows] = np.abs(ref.interpolate(lat.s[rows, 1:])[3])
-    curve = np.sqrt(CURVE_LATERAL_ACCEL / np.maximum(kappa, 1e-9))
-    return np.minimum(limit, curve)
+            grid = np.arange(len(ref.curvature)) * ref.spacing
+            out[rows] = np.interp(lat.s[rows, 1:], grid, curve_speed_envelope(ref))
+    return np.minimum(limit, out)
 
 
 def plan(

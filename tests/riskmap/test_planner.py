@@ -322,3 +322,22 @@ def test_fallback_stop_starts_along_the_heading_and_merges_into_the_line(speed: 
     assert np.all(np.diff(traj[:, 4]) <= 1e-9) and np.all(np.diff(traj[:, 1]) >= -1e-9)
     if speed >= 12.0:  # 27 m travelled: merged into the line's heading
         assert abs(traj[-1, 3] + 0.25) < 0.05
+
+
+def test_target_speed_slows_before_and_in_a_curve() -> None:
+    """The hand-set target: the limit on the straight, the 2.5 m/s^2 curve speed in a 25 m
+    radius turn, and in between never falling faster than 2 m/s^2 of deceleration would."""
+    from riskmap.geometry.polyline import ReferenceLine
+    from riskmap.planner import CURVE_PREVIEW_DECEL, curve_speed_envelope
+
+    straight = np.column_stack((np.linspace(-10.0, 60.0, 71), np.zeros(71)))
+    ang = np.linspace(0.0, np.pi / 2, 40)
+    arc = np.column_stack((60.0 + 25.0 * np.sin(ang), 25.0 - 25.0 * np.cos(ang)))
+    ref = ReferenceLine.from_points(np.vstack((straight, arc[1:])))
+    env = curve_speed_envelope(ref)
+    s = np.arange(len(env)) * ref.spacing
+    in_turn = (s > 75.0) & (s < 100.0)  # well inside the arc (starts at s = 70)
+    np.testing.assert_allclose(env[in_turn], np.sqrt(2.5 * 25.0), rtol=0.08)
+    assert env[s < 10.0].min() > 13.9  # far before the turn: the limit binds, not the curve
+    v2 = env**2
+    assert np.all(np.diff(v2) >= -2.0 * CURVE_PREVIEW_DECEL * ref.spacing - 1e-6)
