@@ -271,6 +271,41 @@ def _open_ends(
     return not bool(lo.any()), not bool(hi.any())
 
 
+ROUTE_EXTEND_M = 30.0  # m: each route line is extended straight this far for the crossing test
+
+
+def _route_segments(ctx: DrivingContext) -> tuple[NDArrayF64, NDArrayF64]:
+    """Start and end points (K, 2) each of the segments of every route line (ego frame), each
+    line extended straight by ``ROUTE_EXTEND_M`` beyond its end."""
+    starts, ends = [], []
+    for ref in ctx.routes:
+        xy = ref.xy
+        if len(xy) >= 2:
+            tail = xy[-1] + ROUTE_EXTEND_M * np.array(
+                [np.cos(ref.heading[-1]), np.sin(ref.heading[-1])]
+            )
+            pts = np.vstack((xy, tail[None]))
+            starts.append(pts[:-1])
+            ends.append(pts[1:])
+    if not starts:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    return np.concatenate(starts), np.concatenate(ends)
+
+
+def _crosses_segments(a_pt: NDArrayF64, b_pt: NDArrayF64, p: NDArrayF64, q: NDArrayF64) -> bool:
+    """Whether segment ``a_pt``-``b_pt`` (2,) meets any of the segments ``p``-``q`` (K, 2)."""
+    if not len(p):
+        return False
+    d, e = b_pt - a_pt, q - p  # (2,), (K, 2)
+    denom = d[0] * e[:, 1] - d[1] * e[:, 0]
+    w = p - a_pt
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (w[:, 0] * e[:, 1] - w[:, 1] * e[:, 0]) / denom  # along a-b
+        u = (w[:, 0] * d[1] - w[:, 1] * d[0]) / denom  # along p-q
+    hit = (np.abs(denom) > 1e-12) & (t >= 0.0) & (t <= 1.0) & (u >= 0.0) & (u <= 1.0)
+    return bool(hit.any())
+
+
 def _active_lines(
     ctx: DrivingContext,
 ) -> list[tuple[NDArrayF64, NDArrayF64, NDArrayF64, float, int, float, float, float]]:
@@ -280,9 +315,17 @@ def _active_lines(
     >= 0, and how far the line counts beyond its start and its end, m: the ego's half width
     less ``STOP_LINE_OVERLAP_M`` at an open end, ``STOP_LINE_MARGIN`` where another stop line
     continues the bar, :func:`_open_ends`); lines behind the front, turned more than 60 degrees
-    from facing it, or of zero length are left out."""
+    from facing it, of zero length, or that no route line crosses (extended by
+    ``STOP_LINE_MARGIN`` at each end; the route lines by ``ROUTE_EXTEND_M`` beyond their ends)
+    are left out. The last rule keeps the stop line of an oncoming lane beside the ego's exit
+    from binding: turning right mid-junction 0.35 rad off its exit, the ego saw that line
+    "facing" it, its extended end reached the exit lane, and the ego stood in the junction
+    until a car hit it (closed loop, ``generated`` seed 89)."""
     out = []
     active = np.isin(ctx.light_states, (RED, YELLOW))
+    if not active.any():
+        return out
+    rp, rq = _route_segments(ctx)
     front0 = np.array([float(ctx.ego_size[0]) / 2, 0.0])
     wide = max(STOP_LINE_MARGIN, float(ctx.ego_size[1]) / 2 - STOP_LINE_OVERLAP_M)
     for k in np.flatnonzero(active):
@@ -300,6 +343,8 @@ def _active_lines(
         side0 = float(nrm @ (front0 - a_pt))
         if side0 < 0:
             continue  # the ego's front is already past it: a line behind never binds
+        if not _crosses_segments(a_pt - STOP_LINE_MARGIN * u, b_pt + STOP_LINE_MARGIN * u, rp, rq):
+            continue  # no route line passes it: another lane's line
         others = np.delete(ctx.stop_lines, k, axis=0)
         open_lo, open_hi = _open_ends(a_pt, u, length, others, wide)
         m_lo = wide if open_lo else STOP_LINE_MARGIN

@@ -181,16 +181,22 @@ def stopping_trajectory(ctx: DrivingContext, decel: float = FALLBACK_DECEL) -> N
 
 
 CURVE_PREVIEW_DECEL = 2.0  # m/s^2: the target speed falls towards a curve ahead at this rate
+# the curve target never asks for less than a turning speed (16 km/h): at 2.5 m/s^2 a 6 m
+# junction turn asked for 3.3 m/s, the ego came into it below the low-speed lattice's 3 m/s,
+# whose paths there ran wide of the turning line, and it stood mid-turn (generated seed 89)
+CURVE_MIN_SPEED = 4.5  # m/s
 
 
 def curve_speed_envelope(ref: ReferenceLine) -> NDArrayF64:
     """(P,) m/s at the line's points (station ``i * ref.spacing``): the highest speed from which
     a stop-free deceleration of ``CURVE_PREVIEW_DECEL`` reaches every later point no faster than
-    its curve speed ``sqrt(CURVE_LATERAL_ACCEL / |curvature|)``:
+    its curve speed ``max(sqrt(CURVE_LATERAL_ACCEL / |curvature|), CURVE_MIN_SPEED)``:
     ``v(s)^2 = min over s' >= s of (v_curve(s')^2 + 2 D (s' - s))``, a reverse running minimum.
     """
     s = np.arange(len(ref.curvature)) * ref.spacing
-    v2 = CURVE_LATERAL_ACCEL / np.maximum(np.abs(ref.curvature), 1e-9)  # (P,) m^2/s^2
+    v2 = np.maximum(
+        CURVE_LATERAL_ACCEL / np.maximum(np.abs(ref.curvature), 1e-9), CURVE_MIN_SPEED**2
+    )  # (P,) m^2/s^2
     ahead = np.minimum.accumulate((v2 + 2.0 * CURVE_PREVIEW_DECEL * s)[::-1])[::-1]
     return np.sqrt(np.maximum(ahead - 2.0 * CURVE_PREVIEW_DECEL * s, 0.0))
 

@@ -376,3 +376,21 @@ def test_row_blocks_cover_every_row_once_within_the_budget() -> None:
     assert [b.start for b in blocks] == list(range(0, 1000, 14)) and blocks[-1].stop == 1000
     assert meas.row_blocks(3, 10**9, 100) == [slice(0, 1), slice(1, 2), slice(2, 3)]  # a row each
     assert meas.row_blocks(0, 5) == []
+
+
+@pytest.mark.parametrize(("y_end", "binds"), [(0.55, False), (-0.3, True)])
+def test_a_red_line_no_route_line_crosses_does_not_bind(y_end: float, binds: bool) -> None:
+    """A red line beside the ego's lane, its near end 0.55 m from the route line (the line of
+    an oncoming lane next to the ego's exit): extended by the ego's half width it would reach
+    the straight sample's path, but no route line crosses it, so it is another lane's line and
+    never binds (an ego turning out of a junction stood there until it was hit; closed loop,
+    ``generated`` seed 89). Moved to cross the route line, the same line binds."""
+    doc = straight_road(lanes=1, ego_speed=8.0)
+    doc["map"]["traffic_lights"] = [
+        {"id": "R", "stop_line": [[22.4, y_end], [22.4, y_end + 3.0]], "state": "red"}
+    ]
+    ctx = DrivingContext.from_request(doc)
+    t = np.arange(1, 31) * 0.1
+    xy = np.stack((8.0 * t, np.zeros(30)), axis=-1)[None]  # (1, 30, 2) straight through
+    _, crosses = light_distance(ctx, xy, np.zeros((1, 30)), np.full((1, 30), 8.0))
+    assert bool(crosses[0]) is binds
