@@ -43,7 +43,12 @@ class MotionFitConfig:
     position_std: float = 0.1  # m, assumed noise of reported positions
     velocity_std: float = 0.2  # m/s, assumed noise of reported velocities
     jerk_std: float = 10.0  # m/s^3, prior on the window's constant jerk
-    lags_s: tuple[float, ...] = (0.0, 0.025, 0.05, 0.075, 0.1)  # candidate velocity lags
+    # candidate velocity lags: none, a position-only estimator's half step, a whole step. Not
+    # the quarter steps in between: exact reports of a motion whose jerk is not constant fit a
+    # 0.025 s lag a little better than none (by 0.04-0.16 in chi-square), which put the start
+    # speed a * 0.025 ahead of the truth every cycle; a closed-loop ego told its exact state
+    # accelerating at 5 m/s^2 ran away from 13 to 26 m/s on a 16.7 m/s road (random seed 1)
+    lags_s: tuple[float, ...] = (0.0, 0.05, 0.1)
     max_accel: float = 10.0  # m/s^2, |acceleration| is clipped to this
     max_yaw_rate: float = 2.0  # rad/s
     yaw_window_s: float = 0.4  # yaw rows used for the yaw rate

@@ -202,29 +202,37 @@ def curve_speed_envelope(ref: ReferenceLine) -> NDArrayF64:
 
 
 def target_speeds(ctx: DrivingContext, lat: Lattice) -> NDArrayF64:
-    """The hand-set cost's target speed ``v_bar`` at every sample point: the sample's route
-    speed limit, or less before and in a curve of its route line (:func:`curve_speed_envelope`
-    at the point's station: the curve speed at ``CURVE_LATERAL_ACCEL``, 2.5 m/s^2 of lateral
-    acceleration, and falling towards a curve ahead at ``CURVE_PREVIEW_DECEL``, 2 m/s^2, so the
-    slowing starts before the curve is inside the 3 s horizon). With the limit alone a left turn
-    of 25 m radius was entered at 12-13 m/s (5.6-7 m/s^2 against the lattice's hard 6 m/s^2), 93
-    of 100 samples were infeasible, the rest left the lane as the turn tightened and the ego left
-    its route (closed loop, ``city`` seed 3).
+    """The hand-set cost's target speed ``v_bar`` per step, one profile per route line: the
+    line's speed limit, or less before and in a curve of it. The profile is a reference drive
+    along the line from the ego's station, at each step as fast as the line's
+    :func:`curve_speed_envelope` allows where the reference is then (the curve speed at
+    ``CURVE_LATERAL_ACCEL``, 2.5 m/s^2 of lateral acceleration, falling towards a curve ahead
+    at ``CURVE_PREVIEW_DECEL``, so that slowing starts before the curve is inside the 3 s
+    horizon). One profile for all the line's samples: a target read at each sample's own
+    station made a car standing in a curve cheaper than one moving on (its target stayed low),
+    and a closed-loop ego stood 12 s after a turn (``random`` seed 1). With the limit alone a
+    25 m left turn was entered at 12-13 m/s (5.6-7 m/s^2 against the lattice's hard 6 m/s^2)
+    and the ego left its route (``city`` seed 3).
 
     Args:
-        lat: the lattice (``s`` (S, 31) stations on each sample's route line, ``route_index``).
+        lat: the lattice (``route_index`` (S,)).
 
     Returns:
         (S, 30) m/s at t = 0.1 ... 3.0 s.
     """
-    limit = ctx.route_speed_limits[lat.route_index][:, None]  # (S, 1)
-    out = np.empty(lat.s[:, 1:].shape)
+    t = T_GRID[1:]  # (30,)
+    profiles = np.empty((len(ctx.routes), len(t)))
     for r, ref in enumerate(ctx.routes):
-        rows = lat.route_index == r
-        if rows.any():
-            grid = np.arange(len(ref.curvature)) * ref.spacing
-            out[rows] = np.interp(lat.s[rows, 1:], grid, curve_speed_envelope(ref))
-    return np.minimum(limit, out)
+        limit = float(ctx.route_speed_limits[r])
+        grid = np.arange(len(ref.curvature)) * ref.spacing
+        env = np.minimum(curve_speed_envelope(ref), limit)  # (P,)
+        s0 = ref.origin_frenet[0]
+        v = np.full(len(t), limit)
+        for _ in range(4):  # fixed point of s(t) = s0 + integral of env(s(t)) dt
+            s_ref = s0 + np.cumsum(v) * DT
+            v = np.interp(s_ref, grid, env)
+        profiles[r] = v
+    return profiles[lat.route_index]
 
 
 def plan(

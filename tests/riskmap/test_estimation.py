@@ -38,6 +38,31 @@ def test_exact_rows_of_a_constant_acceleration_are_fitted_exactly(v0: float, a: 
     assert m.lag == 0.0
 
 
+# a closed-loop ego's exact rows (SUMO, random seed 1, t = 1.0 s), ego frame [x, y, yaw, vx, vy]:
+# its acceleration rose from 2 to 5.5 m/s^2 over the window
+_SUMO_ROWS = [
+    [-14.9567, -0.3273, 0.0163, 7.4897, 0.1223], [-14.181, -0.3179, 0.0266, 7.6944, 0.2049],
+    [-13.3849, -0.3028, 0.0339, 7.8973, 0.2677], [-12.5687, -0.2828, 0.0384, 8.0986, 0.3115],
+    [-11.7326, -0.2581, 0.0404, 8.2985, 0.3352], [-10.877, -0.2287, 0.0397, 8.4959, 0.3377],
+    [-10.0023, -0.1947, 0.0382, 8.8483, 0.3382], [-9.0908, -0.1612, 0.0354, 9.2439, 0.3275],
+    [-8.1386, -0.1291, 0.032, 9.6873, 0.31], [-7.1338, -0.099, 0.0281, 10.2419, 0.2883],
+    [-6.0813, -0.0716, 0.0239, 10.7195, 0.256], [-4.9746, -0.0477, 0.0194, 11.2603, 0.2187],
+    [-3.8129, -0.0279, 0.0148, 11.811, 0.1744], [-2.5962, -0.0128, 0.01, 12.3606, 0.1231],
+    [-1.3252, -0.0033, 0.005, 12.9037, 0.065], [0.0, 0.0, 0.0, 13.4452, 0.0],
+]  # fmt: skip
+
+
+def test_exact_rows_of_a_rising_acceleration_are_not_read_as_late() -> None:
+    """Exact reports of a rising acceleration (the jerk is not constant): no lag is read into
+    them and the speed is the reported one. With quarter-step lag candidates the fit took
+    0.025 s, 13.59 m/s against the true 13.45, every cycle, and the closed-loop ego ran away
+    from 13 to 26 m/s on a 16.7 m/s road."""
+    st = np.asarray(_SUMO_ROWS)
+    m = fit_motion(HISTORY_T, st, np.ones(16, dtype=bool))
+    assert m.lag == 0.0
+    assert m.speed == pytest.approx(13.4452, abs=0.02)
+
+
 @pytest.mark.parametrize(("v0", "a"), [(12.0, -4.0), (8.0, -6.0), (3.0, 2.5)])
 def test_a_half_step_lag_is_recognised_and_removed(v0: float, a: float) -> None:
     st, mask = _rows(v0, a, lag=True)

@@ -341,3 +341,27 @@ def test_target_speed_slows_before_and_in_a_curve() -> None:
     assert env[s < 10.0].min() > 13.9  # far before the turn: the limit binds, not the curve
     v2 = env**2
     assert np.all(np.diff(v2) >= -2.0 * CURVE_PREVIEW_DECEL * ref.spacing - 1e-6)
+
+
+def test_target_speed_profile_is_one_per_line_and_rises_out_of_a_curve() -> None:
+    """The target is a reference drive along the line from the ego's station, the same for
+    every sample of the line: a car standing at the end of a curve gets a target that rises
+    as the reference leaves it, so standing is not cheaper than moving on (read at each
+    sample's own station, a standing sample kept the curve's low target)."""
+    from riskmap.lattice import sample_lattice
+    from riskmap.planner import target_speeds
+
+    ang = np.linspace(0.0, np.pi / 2, 30)
+    arc = np.column_stack((20.0 * np.sin(ang), 20.0 - 20.0 * np.cos(ang)))
+    out = np.column_stack((np.full(40, 20.0), np.linspace(20.5, 120.0, 40)))
+    doc = straight_road(lanes=1, ego_speed=0.0)
+    line = np.vstack((arc, out)) - arc[-3]  # the ego stands near the curve's end
+    doc["map"]["route"] = [{"id": "r", "centerline": line.tolist(), "speed_limit": 13.9}]
+    for row in doc["ego"]["states"]:
+        row[3] = float(np.arctan2(*(arc[-2] - arc[-4])[::-1]))
+    ctx = DrivingContext.from_request(doc)
+    lat = sample_lattice(ctx, 100)
+    vt = target_speeds(ctx, lat)
+    assert np.all(vt == vt[:1])  # one profile for all samples of the line
+    assert vt[0, -1] > vt[0, 0] + 2.0 and np.all(np.diff(vt[0]) >= -1e-9)
+    assert plan(ctx, num_samples=100).trajectory[-1, 4] > 1.0  # it moves on
