@@ -272,11 +272,15 @@ def _open_ends(
 
 
 ROUTE_EXTEND_M = 30.0  # m: each route line is extended straight this far for the crossing test
+OWN_LANE_M = 1.8  # m: a map lane this near the ego, ...
+OWN_LANE_RAD = 0.5  # ... heading within this of the ego's there, is a lane the ego is in
 
 
 def _route_segments(ctx: DrivingContext) -> tuple[NDArrayF64, NDArrayF64]:
     """Start and end points (K, 2) each of the segments of every route line (ego frame), each
-    line extended straight by ``ROUTE_EXTEND_M`` beyond its end."""
+    line extended straight by ``ROUTE_EXTEND_M`` beyond its end, and of every map lane the ego
+    is in (a segment within ``OWN_LANE_M`` of the origin heading within ``OWN_LANE_RAD`` of +x:
+    a car two lanes from its route line still stops at its own lane's red line)."""
     starts, ends = [], []
     for ref in ctx.routes:
         xy = ref.xy
@@ -287,6 +291,21 @@ def _route_segments(ctx: DrivingContext) -> tuple[NDArrayF64, NDArrayF64]:
             pts = np.vstack((xy, tail[None]))
             starts.append(pts[:-1])
             ends.append(pts[1:])
+    lanes = [ln for ln in ctx.lanes if len(ln) >= 2]
+    if lanes:
+        p = np.concatenate([ln[:-1] for ln in lanes])  # (K, 2)
+        q = np.concatenate([ln[1:] for ln in lanes])
+        which = np.concatenate([np.full(len(ln) - 1, i) for i, ln in enumerate(lanes)])
+        d = q - p
+        t = np.clip(
+            -np.einsum("kc,kc->k", p, d) / np.maximum(np.einsum("kc,kc->k", d, d), 1e-12), 0, 1
+        )
+        dist = np.hypot(*(p + t[:, None] * d).T)
+        aligned = np.abs(np.arctan2(d[:, 1], d[:, 0])) <= OWN_LANE_RAD
+        own = np.unique(which[(dist <= OWN_LANE_M) & aligned])
+        keep = np.isin(which, own)
+        starts.append(p[keep])
+        ends.append(q[keep])
     if not starts:
         return np.zeros((0, 2)), np.zeros((0, 2))
     return np.concatenate(starts), np.concatenate(ends)
@@ -315,12 +334,15 @@ def _active_lines(
     >= 0, and how far the line counts beyond its start and its end, m: the ego's half width
     less ``STOP_LINE_OVERLAP_M`` at an open end, ``STOP_LINE_MARGIN`` where another stop line
     continues the bar, :func:`_open_ends`); lines behind the front, turned more than 60 degrees
-    from facing it, of zero length, or that no route line crosses (extended by
-    ``STOP_LINE_MARGIN`` at each end; the route lines by ``ROUTE_EXTEND_M`` beyond their ends)
-    are left out. The last rule keeps the stop line of an oncoming lane beside the ego's exit
-    from binding: turning right mid-junction 0.35 rad off its exit, the ego saw that line
-    "facing" it, its extended end reached the exit lane, and the ego stood in the junction
-    until a car hit it (closed loop, ``generated`` seed 89)."""
+    from facing it, of zero length, or that neither a route line nor a lane the ego is in
+    crosses (extended by ``STOP_LINE_MARGIN`` at each end; the route lines by
+    ``ROUTE_EXTEND_M`` beyond their ends; :func:`_route_segments`) are left out. The last rule
+    keeps the stop line of an oncoming lane beside the ego's exit from binding: turning right
+    mid-junction 0.35 rad off its exit, the ego saw that line "facing" it, its extended end
+    reached the exit lane, and the ego stood in the junction until a car hit it (closed loop,
+    ``generated`` seed 89). The lanes the ego is in count as well as the route lines: with the
+    route lines alone, an ego two lanes from its route line ran its own lane's red line
+    (``random`` seed 8)."""
     out = []
     active = np.isin(ctx.light_states, (RED, YELLOW))
     if not active.any():

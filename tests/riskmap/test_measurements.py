@@ -394,3 +394,24 @@ def test_a_red_line_no_route_line_crosses_does_not_bind(y_end: float, binds: boo
     xy = np.stack((8.0 * t, np.zeros(30)), axis=-1)[None]  # (1, 30, 2) straight through
     _, crosses = light_distance(ctx, xy, np.zeros((1, 30)), np.full((1, 30), 8.0))
     assert bool(crosses[0]) is binds
+
+
+def test_the_red_line_of_the_lane_the_ego_is_in_binds_off_its_route_line() -> None:
+    """The ego in lane 2, its only route line lane 0 (a lane change pending), a red line across
+    lane 2 alone: no route line crosses it, but the ego's own lane (a map lane) does, so it
+    binds (with the route lines alone the ego ran it; closed loop, ``random`` seed 8)."""
+    doc = straight_road(lanes=3, ego_lane=2, ego_speed=8.0)
+    lanes = {r["id"]: r for r in doc["map"]["route"]} | {r["id"]: r for r in doc["map"]["lanes"]}
+    doc["map"]["route"] = [dict(lanes["lane0"], speed_limit=13.9)]
+    doc["map"]["lanes"] = [
+        {"id": k, "centerline": lanes[k]["centerline"]} for k in ("lane1", "lane2")
+    ]
+    y2 = 2 * 3.5
+    doc["map"]["traffic_lights"] = [
+        {"id": "R", "stop_line": [[22.4, y2 - 1.75], [22.4, y2 + 1.75]], "state": "red"}
+    ]
+    ctx = DrivingContext.from_request(doc)
+    t = np.arange(1, 31) * 0.1
+    xy = np.stack((8.0 * t, np.zeros(30)), axis=-1)[None]  # straight on in its own lane
+    _, crosses = light_distance(ctx, xy, np.zeros((1, 30)), np.full((1, 30), 8.0))
+    assert bool(crosses[0])
