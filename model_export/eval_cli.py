@@ -49,6 +49,8 @@ def _parser() -> argparse.ArgumentParser:
         metavar="NAME=DIR",
         help="a cost-data dir of real logs (test split)",
     )
+    tb.add_argument("--bc-config", default="model_export/configs/bc_vec.json",
+                    help="the BC-Vec training config")  # fmt: skip
     tb.add_argument("--doc", default="docs/results.md")
     return p
 
@@ -115,7 +117,8 @@ def _tables(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     base = json.loads(Path(args.config).read_text(encoding="utf-8"))
     samples = {int(k): v for k, v in (t.split("=", 1) for t in args.samples)}
     real = dict(t.split("=", 1) for t in args.real)
-    doc = run_tables(base, args.runs, samples, real, f"{args.runs}/tables.json")
+    bc_cfg = json.loads(Path(args.bc_config).read_text(encoding="utf-8"))
+    doc = run_tables(base, args.runs, samples, real, f"{args.runs}/tables.json", bc_cfg)
     command = "riskmap-eval " + shlex.join(list(argv) if argv is not None else sys.argv[1:])
     plot = plot_tables(doc, str(Path(args.doc).parent / "img" / "stage2_tables.png"))
     md = (

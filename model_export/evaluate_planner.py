@@ -10,7 +10,11 @@ agent boxes, off-route rate, jerk). Methods:
 - ``riskmap`` (and variants): the lattice with the learned risk heads' parameters, converted by
   :func:`riskmap.model_io.cost_params_from_outputs` and costed by
   :func:`riskmap.cost.evaluate_cost`, the service's code path.
-- ``bc``: the behaviour-cloning MLP (:class:`model_export.train_cost.BCPlanner`).
+- ``bc``: the behaviour-cloning baseline BC-Vec (:mod:`model_export.bc_vec`): its top-scored
+  mode as the network outputs it (no smoothing); a checkpoint of the old MLP
+  (:class:`model_export.train_cost.BCPlanner`) still loads. Its jerk is
+  :func:`riskmap.metrics.jerk_from_positions` of those positions (it has no acceleration
+  channel), yaw the heading of the motion between steps.
 
 Lattice methods pick the least-cost sample among the selectable ones (feasible, no hard
 constraint violated); a window with none takes the least-cost real sample (the share is
@@ -29,10 +33,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from model_export.bc_vec import BCVec
+from model_export.bc_vec import plan as bc_vec_plan
 from model_export.cost_data import load_split
 from model_export.cost_measure import measurements_from_array
 from model_export.train_cost import (
-    BCPlanner,
     CostTrainConfig,
     RiskHeads,
     load_bc,
@@ -118,10 +123,13 @@ def plans(method: str, data: dict[str, np.ndarray], path: str | None = None) -> 
         p = default_params()
         return _lattice_plan(data, lattice_costs(data, lambda w: p))
     if method == "bc":
-        model: BCPlanner = load_bc(path)  # type: ignore[arg-type]
-        with torch.no_grad():
-            xy = model(torch.from_numpy(data["context"]), torch.from_numpy(data["state"]))
-        xy = xy.numpy().astype(np.float64)
+        model = load_bc(path)  # type: ignore[arg-type]
+        if isinstance(model, BCVec):
+            xy = bc_vec_plan(model, data)["xy"]
+        else:
+            with torch.no_grad():
+                xy = model(torch.from_numpy(data["context"]), torch.from_numpy(data["state"]))
+            xy = xy.numpy().astype(np.float64)
         return {"xy": xy, "yaw": _heading_of(xy), "accel": None, "no_selectable": 0.0}
     # a learned cost: method "riskmap" or any variant name, path = its best.pt
     params = head_params(load_heads(path), data)  # type: ignore[arg-type]
@@ -191,6 +199,7 @@ def run_tables(
     sample_data: dict[int, str] | None = None,
     real_data: dict[str, str] | None = None,
     results_json: str = "runs/tables/tables.json",
+    bc_config: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train every variant and the BC baseline, evaluate, and return the tables' numbers.
 
@@ -200,6 +209,8 @@ def run_tables(
             other lattice sizes (Table II's sample counts, no retraining); the training data's
             own size is ``base_config``'s.
         real_data: ``{name: cost-data dir}`` of real logs (their ``test`` split) for Table I.
+        bc_config: the ``riskmap-train bc`` config of BC-Vec (its data and output dirs are
+            replaced by the tables'); None: its defaults.
     """
     t0 = time.perf_counter()
     runs = Path(runs_dir)
@@ -211,7 +222,7 @@ def run_tables(
         tc: CostTrainConfig = cost_config_from_dict(cfg)
         trained[name] = train_cost(tc)
         print(f"trained {name}: val ADE {trained[name]['best_val_ade']:.3f}", flush=True)
-    bc = train_bc(base_config["data_root"], str(runs / "bc"))
+    bc = train_bc(base_config["data_root"], str(runs / "bc"), config=bc_config)
     print(f"trained bc: val ADE {bc['best_val_ade']:.3f}", flush=True)
     root = base_config["data_root"]
     learned = {n: (n, str(runs / n / "best.pt")) for n in VARIANTS}
@@ -268,7 +279,7 @@ def tables_markdown(doc: dict[str, Any], command: str) -> str:
     names = {
         "constant_velocity": "Constant velocity",
         "handset": "Hand-set cost",
-        "bc": "BC (ChauffeurNet-Vec style)",
+        "bc": "BC-Vec",
         "riskmap": "RiskMap (learned, Risk + TV)",
     }
     out = [f"Made by `{command}` on {doc['created']} ({doc['machine']}), "
@@ -324,7 +335,7 @@ def plot_tables(doc: dict[str, Any], path: str = "docs/img/stage2_tables.png") -
     test = doc["results"]["test"]
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
     methods = [m for m in ("constant_velocity", "handset", "bc", "riskmap") if m in test]
-    names = {"constant_velocity": "CV", "handset": "hand-set", "bc": "BC", "riskmap": "RiskMap"}
+    names = {"constant_velocity": "CV", "handset": "hand-set", "bc": "BC-Vec", "riskmap": "RiskMap"}
     for ax, key, label in ((axes[0], "ade", "ADE (m)"), (axes[1], "collision_3s", "coll. 3 s")):
         ax.bar([names[m] for m in methods], [test[m][key] for m in methods], color="tab:blue")
         ax.set_title(f"Table I: {label}")

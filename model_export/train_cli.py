@@ -6,7 +6,8 @@ command runs data-parallel under ``torchrun --nproc_per_node=W -m model_export.t
 
 Stage 2: ``riskmap-train cost-data --config FILE`` precomputes lattice samples and measurements
 (:mod:`model_export.cost_data`), ``riskmap-train cost --config FILE`` trains the risk heads
-(:mod:`model_export.train_cost`), ``riskmap-train bc`` the behaviour-cloning baseline.
+(:mod:`model_export.train_cost`), ``riskmap-train bc [--config FILE]`` the behaviour-cloning
+baseline BC-Vec (:mod:`model_export.bc_vec`).
 """
 
 from __future__ import annotations
@@ -34,10 +35,12 @@ def _parser() -> argparse.ArgumentParser:
     co.add_argument("--config", required=True, help="JSON config (model_export/configs/)")
     co.add_argument("--out", default=None, help="output directory (default: the config's)")
     co.add_argument("--no-progress", action="store_true")
-    bc = sub.add_parser("bc", help="train the behaviour-cloning baseline")
-    bc.add_argument("--data", default="data/cost")
-    bc.add_argument("--out", default="runs/bc")
-    bc.add_argument("--epochs", type=int, default=40)
+    bc = sub.add_parser("bc", help="train the behaviour-cloning baseline (BC-Vec)")
+    bc.add_argument("--config", default=None, help="JSON config (model_export/configs/bc_vec.json)")
+    bc.add_argument("--data", default=None, help="cost-data dir (default: the config's)")
+    bc.add_argument("--out", default=None, help="output directory (default: the config's)")
+    bc.add_argument("--epochs", type=int, default=None, help="override the config's epochs")
+    bc.add_argument("--no-progress", action="store_true")
     return p
 
 
@@ -67,9 +70,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(json.dumps({k: summary[k] for k in ("best_val_ade", "best_epoch", "wall_time_s")}))
         return 0
     if args.command == "bc":
-        from model_export.train_cost import train_bc
+        from model_export.bc_vec import bc_config_from_dict, train_bc_vec
 
-        print(json.dumps(train_bc(args.data, args.out, args.epochs)))
+        data = _json(args.config) if args.config else {}
+        for key, value in (("data_root", args.data), ("out_dir", args.out),
+                           ("epochs", args.epochs)):  # fmt: skip
+            if value is not None:
+                data[key] = value
+        if args.no_progress:
+            data["progress"] = False
+        summary = train_bc_vec(bc_config_from_dict(data))
+        keys = ("best_val_ade", "best_val_min_ade", "best_epoch", "untrained_val_ade",
+                "wall_time_s")  # fmt: skip
+        print(json.dumps({k: summary[k] for k in keys}))
         return 0
     from model_export.train_predictor import ConfigError, load_config, train
 

@@ -9,7 +9,8 @@ sample are left out of training (counted in the summary).
 Validation after every epoch: the losses and the open-loop ADE of the selected sample (least
 cost among the selectable ones) against the demonstration. Files in ``out_dir``: ``best.pt``
 (least val ADE: heads' state dict + configs), ``metrics.csv``, ``curves.png``, ``summary.json``.
-The behaviour-cloning baseline (``riskmap-train bc``) trains here too (:func:`train_bc`).
+The behaviour-cloning baseline (``riskmap-train bc``, :func:`train_bc`) is BC-Vec
+(:mod:`model_export.bc_vec`).
 """
 
 from __future__ import annotations
@@ -221,10 +222,12 @@ def load_heads(path: Path | str) -> RiskHeads:
 
 
 # ---------------------------------------------------------------------------------------------
-# Behaviour cloning baseline (ChauffeurNet-Vec in spirit)
+# Behaviour cloning baseline: BC-Vec (model_export/bc_vec.py); the MLP of before stays loadable
 # ---------------------------------------------------------------------------------------------
 class BCPlanner(nn.Module):
-    """An MLP from the stage-1 context feature and ego state to the ego's 30 future positions."""
+    """The first BC baseline (before issue 16), kept to load its checkpoints: an MLP from the
+    stage-1 context feature and [speed, speed limit] to 30 free positions (L1). It did not learn
+    (test ADE 1.123 m against constant velocity's 1.134, jerk 117 m/s^3); BC-Vec replaces it."""
 
     def __init__(self, context_dim: int = 192, hidden: int = 256) -> None:
         super().__init__()
@@ -242,49 +245,33 @@ class BCPlanner(nn.Module):
 
 
 def train_bc(
-    data_root: str, out_dir: str, epochs: int = 40, perturb: float = 0.5, seed: int = 0
+    data_root: str,
+    out_dir: str,
+    epochs: int | None = None,
+    config: dict[str, Any] | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
-    """Train :class:`BCPlanner` with L1 on the demo; with probability ``perturb`` a window uses
-    its perturbed-history context feature (``context_perturbed``) for the same target."""
-    torch.manual_seed(seed)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    keys = ("context", "context_perturbed", "state", "demo_xy")
-    tr = to_tensors(load_split(data_root, "train"), keys)
-    va = to_tensors(load_split(data_root, "val"), keys)
-    model = BCPlanner(tr["context"].shape[1])
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
-    gen = torch.Generator().manual_seed(seed)
-    n, best, rows = len(tr["context"]), float("inf"), []
-    t0 = time.perf_counter()
-    for epoch in range(epochs):
-        model.train()
-        perm = torch.randperm(n, generator=gen)
-        for i in range(0, n, 128):
-            idx = perm[i : i + 128]
-            use_p = torch.rand(len(idx), 1, generator=gen) < perturb
-            ctx = torch.where(use_p, tr["context_perturbed"][idx], tr["context"][idx])
-            loss = (model(ctx, tr["state"][idx]) - tr["demo_xy"][idx]).abs().mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-        model.eval()
-        with torch.no_grad():
-            pred = model(va["context"], va["state"])
-            ade = float(torch.linalg.vector_norm(pred - va["demo_xy"], dim=-1).mean())
-        rows.append({"epoch": epoch, "val_ade": ade, "time_s": round(time.perf_counter() - t0, 2)})
-        if ade < best:
-            best = ade
-            torch.save({"model": model.state_dict(), "epoch": epoch, "val_ade": ade}, out / "bc.pt")
-    _write_csv(rows, out / "bc_metrics.csv")
-    summary = {"best_val_ade": best, "epochs": epochs, "perturb": perturb,
-               "wall_time_s": round(time.perf_counter() - t0, 2)}  # fmt: skip
-    (out / "bc_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return summary
+    """Train the BC-Vec baseline (:func:`model_export.bc_vec.train_bc_vec`) on ``data_root``'s
+    train / val splits into ``out_dir/bc.pt``; ``config`` is a ``riskmap-train bc`` JSON dict
+    (default: :class:`model_export.bc_vec.BCVecTrainConfig`'s defaults, those of
+    ``model_export/configs/bc_vec.json``). Returns the summary (``best_val_ade``, ...)."""
+    from model_export.bc_vec import bc_config_from_dict, train_bc_vec
+
+    d = {**(config or {}), "data_root": data_root, "out_dir": out_dir, "progress": progress}
+    if epochs is not None:
+        d["epochs"] = epochs
+    d.pop("figure", None)
+    return train_bc_vec(bc_config_from_dict(d))
 
 
-def load_bc(path: Path | str) -> BCPlanner:
+def load_bc(path: Path | str) -> nn.Module:
+    """The eval-mode baseline of a ``bc.pt``: a :class:`model_export.bc_vec.BCVec` (checkpoints
+    with ``kind == "bc_vec"``) or the old :class:`BCPlanner`."""
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
+    if ckpt.get("kind") == "bc_vec":
+        from model_export.bc_vec import load_bc_vec
+
+        return load_bc_vec(ckpt)
     state = ckpt["model"]
     model = BCPlanner(state["net.0.weight"].shape[1] - 2)
     model.load_state_dict(state)
