@@ -263,6 +263,8 @@ def run_loop(
             nxt = response["trajectory"][1]
             _, x, y, yaw, v, _ = truth[-1]
             v_new = max(v + (nxt[4] - row[4]), 0.0)
+            if row[4] <= 0.05:  # stopped by its first row: a stop, not "keep the speed"
+                v_new = max(v - 8.0 * DT, 0.0)
             step = 0.5 * (v + v_new) * DT
             # the plan's curvature over the step (rows 1 -> 2), turned for the distance moved
             ds = float(np.hypot(nxt[1] - row[1], nxt[2] - row[2]))

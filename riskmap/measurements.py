@@ -73,6 +73,9 @@ STOP_HOLD_M = 5.0  # m
 # a binding line excludes samples whose front comes nearer than this (or, for an ego already
 # nearer, that move its front on by more than STOP_LINE_CREEP_M): a stopped ego waits short of
 # the line instead of creeping onto it cycle after cycle
+# a slow ego whose front is just past a red or yellow line (it crept on, or a noisy position
+# puts it there) holds: the line still binds within this distance behind the front
+PAST_LINE_HOLD_M = 0.5
 STOP_LINE_BUFFER_M = 0.3
 STOP_LINE_CREEP_M = 0.02
 # a sample must end (t = 3 s) far enough behind every agent ahead in its corridor to stop behind
@@ -363,7 +366,7 @@ def _active_lines(
         if -nrm[0] < STOP_LINE_MIN_FACING:
             continue  # a line along the ego's heading governs crossing traffic, not the ego
         side0 = float(nrm @ (front0 - a_pt))
-        if side0 < 0:
+        if side0 < (-PAST_LINE_HOLD_M if ctx.ego_speed < STOP_HOLD_SPEED else 0.0):
             continue  # the ego's front is already past it: a line behind never binds
         if not _crosses_segments(a_pt - STOP_LINE_MARGIN * u, b_pt + STOP_LINE_MARGIN * u, rp, rq):
             continue  # no route line passes it: another lane's line
@@ -389,9 +392,9 @@ def binding_stop_lines(ctx: DrivingContext) -> list[tuple[float, bool]]:
     (:func:`light_distance`'s rule)."""
     emergency = emergency_stop_distance(ctx.ego_speed, ctx.ego_accel)
     return [
-        (side0, _binds(ctx, state, side0, emergency))
+        (max(side0, 0.0), side0 < 0.0 or _binds(ctx, state, side0, emergency))
         for _, _, _, _, state, side0, _, _ in _active_lines(ctx)
-    ]
+    ]  # a line just behind a slow ego's front holds it: at 0 m, binding
 
 
 def light_distance(
@@ -436,6 +439,16 @@ def light_distance(
         crossed = np.maximum.accumulate(crossing, axis=1)
         on_way = within & ((delta >= 0) | crossed)
         d_tl = np.where(on_way, np.minimum(d_tl, delta), d_tl)
+        if side0 < 0.0:
+            # a slow ego just past the line (a creep, or 0.1 m of position noise that put the
+            # front over it: the line was then "behind" and a replanned creep crossed on red,
+            # closed loop turns seed 3 under lag): no sample moves the front on by more than
+            # STOP_LINE_CREEP_M, speeds up or ends moving
+            here = np.any(within, axis=1)
+            moved_on = np.any(within & (delta < side0 - STOP_LINE_CREEP_M), axis=1)
+            speeding = np.any(speed > max(v0, 0.05) + 1e-3, axis=1) | (speed[:, -1] > 0.05)
+            crosses |= here & (moved_on | speeding)
+            continue
         floor = min(STOP_LINE_BUFFER_M, side0 - STOP_LINE_CREEP_M)
         room0 = side0 - max(floor, 0.0)
         if not _binds(ctx, state, side0, emergency):

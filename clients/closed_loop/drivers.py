@@ -256,6 +256,11 @@ def command(ep: Any, order: Order) -> tuple[NDArrayF64, float]:
 
 
 MAX_CURVATURE = 0.25  # 1/m: the tightest turn the executed ego makes (a 4 m radius)
+# a plan whose first row stands still is executed as a stop at up to this deceleration: its
+# speed change over the next step (0 -> 0) said "keep the speed", and an ego creeping at
+# 0.5 m/s onto a red line kept creeping through fallback after fallback (turns seed 3, lag)
+STOPPED_MPS = 0.05
+STOP_BRAKE_MPS2 = 8.0
 
 
 def tracking_step(order: Order, state: NDArrayF64) -> tuple[float, float, float, float]:
@@ -264,13 +269,16 @@ def tracking_step(order: Order, state: NDArrayF64) -> tuple[float, float, float,
     ``order.speed_step`` (at least 0), moved ``DT`` at the mean of the two speeds along the
     plan's path, i.e. turning at the plan's curvature over this step (its turn from
     ``order.origin`` to the row over the distance between them, at most ``MAX_CURVATURE``) for
-    the distance it travels. A car turns only as it moves: the plan's yaw change applied as
+    the distance it travels; a plan already stopped at its first row brakes the ego at up to
+    ``STOP_BRAKE_MPS2``. A car turns only as it moves: the plan's yaw change applied as
     such turned a creeping ego by whatever a plan's first row said (a fallback's 0.28 rad at
     4 cm of travel; closed loop ``random`` seed 8)."""
     assert order.origin is not None and order.speed_step is not None
     tx, ty, tyaw, tvx, tvy = (float(c) for c in state[:5])
     v_true = math.hypot(tvx, tvy)
     v = max(v_true + order.speed_step, 0.0)
+    if float(order.row[4]) <= STOPPED_MPS:  # the plan is stopped by its first row: brake
+        v = max(v_true - STOP_BRAKE_MPS2 * DT, 0.0)
     dyaw_plan = math.remainder(float(order.row[3]) - float(order.origin[2]), math.tau)
     ds_plan = math.hypot(
         float(order.row[1]) - order.origin[0], float(order.row[2]) - order.origin[1]

@@ -297,6 +297,9 @@ def test_tracking_executes_the_plans_change_from_the_true_state() -> None:
     assert yaw == pytest.approx(MAX_CURVATURE * 0.04)  # the tightest turn over 4 cm
     standing = Order(np.array([0.1, 0.3, 0.0, 0.3, 0.0, 0.0]), origin, speed_step=0.0)
     assert tracking_step(standing, np.zeros(5))[2] == 0.0
+    # a plan stopped by its first row (its next step's change is 0 -> 0) stops a creeping ego
+    stop = Order(np.array([0.1, 0.3, 0.0, 0.0, 0.0, 0.0]), origin, speed_step=0.0)
+    assert tracking_step(stop, np.array([0.0, 0.0, 0.0, 0.5, 0.0]))[3] == 0.0
     # a stop is never a reversal
     _, _, _, v = tracking_step(Order(row, origin, -2.0), np.array([0.0, 0.0, 0.0, 0.5, 0.0]))
     assert v == 0.0

@@ -27,6 +27,7 @@ from riskmap.measurements import (
     wedge_table,
 )
 from riskmap.metrics import boxes_overlap
+from riskmap.planner import plan
 from riskmap.prediction import Prediction, constant_velocity
 from riskmap.synthetic import straight_road
 
@@ -415,3 +416,25 @@ def test_the_red_line_of_the_lane_the_ego_is_in_binds_off_its_route_line() -> No
     xy = np.stack((8.0 * t, np.zeros(30)), axis=-1)[None]  # straight on in its own lane
     _, crosses = light_distance(ctx, xy, np.zeros((1, 30)), np.full((1, 30), 8.0))
     assert bool(crosses[0])
+
+
+@pytest.mark.parametrize("past", [0.05, 0.3])
+def test_a_slow_ego_just_past_a_red_line_holds(past: float) -> None:
+    """Creeping at 0.3 m/s with its front ``past`` m over a red line (a creep, or position
+    noise that put it there): the line still binds, so samples that move on, speed up or end
+    moving are excluded and the plan holds (the line counted as behind the front and a
+    replanned creep crossed on red; closed loop, turns seed 3 under lag)."""
+    x_line = 2.4 - past  # the front is at x = 2.4
+    doc = straight_road(lanes=1, ego_speed=0.3, lights=[(x_line, "red")])
+    ctx = DrivingContext.from_request(doc)
+    result = plan(ctx, num_samples=100)
+    front = result.trajectory[:, 1] + 2.4
+    assert front.max() <= 2.4 + 0.05 and result.trajectory[-1, 4] <= 0.05
+    # a fast ego past the line is through it: the line no longer binds
+    fast = DrivingContext.from_request(
+        straight_road(lanes=1, ego_speed=8.0, lights=[(x_line, "red")])
+    )
+    assert (
+        not plan(fast, num_samples=100).warnings
+        and plan(fast, num_samples=100).trajectory[-1, 4] > 5.0
+    )
