@@ -96,7 +96,7 @@ def describe_params(params: CostParams) -> dict[str, Any]:
         "w_smooth": {"acceleration": w_acc, "yaw_rate": w_yaw},
         "w_d": float(params.w_d),
         "v_target": (
-            "the route line's speed limit"
+            "the route line's speed limit, lowered before and in curves (planner.target_speeds)"
             if params.v_target is None
             else np.asarray(params.v_target).tolist()
         ),
