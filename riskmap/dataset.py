@@ -94,6 +94,7 @@ from riskmap.errors import RequestError
 from riskmap.extract import (
     ALIGN_COS,
     DRIVABLE,
+    ROUTE_MIN_SPEED,
     TIE_M,
     FrameTruth,
     _nearest_on_lines,
@@ -367,16 +368,10 @@ def _near_boxes(boxes: NDArrayF64, xy: NDArrayF64, radius: float) -> list[int]:
 
 def _route_need_bound(scene: Scene, k: int) -> float:
     """An upper bound (m) on the route length ``extract_request`` asks for at frame k (its
-    defaults: the ego's logged path over ``ROUTE_AHEAD_S`` or speed x that, plus the margin)."""
+    defaults: ``max(speed, ROUTE_MIN_SPEED) x ROUTE_AHEAD_S`` plus the margin)."""
     tr = scene.tracks
-    e = tr.ego_index
-    fut = np.flatnonzero(tr.valid[e, k + 1 :]) + k + 1
-    t = scene.timestamps[fut] - scene.timestamps[k]
-    cut = int(np.searchsorted(t, ROUTE_AHEAD_S - 1e-6)) + 1  # through the first frame >= 3 s
-    path = np.concatenate([tr.states[e, k, None, :2], tr.states[e, fut[:cut], :2]])
-    arc = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
-    speed = float(np.hypot(*tr.states[e, k, 3:5]))
-    return arc + speed * ROUTE_AHEAD_S + ROUTE_MARGIN_M
+    speed = float(np.hypot(*tr.states[tr.ego_index, k, 3:5]))
+    return max(speed, ROUTE_MIN_SPEED) * ROUTE_AHEAD_S + ROUTE_MARGIN_M
 
 
 def _lanes_crop_is_exact(

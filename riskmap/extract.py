@@ -7,8 +7,10 @@ scene's map frame (metres, radians CCW from +x, m/s); ``t`` is seconds relative 
 
 How ``map.route`` is chosen (the ego's logged future stands in for a navigation route):
 
-1. The needed length is the arc length of the ego's logged path over the next ``route_ahead_s``
-   (or speed x ``route_ahead_s`` where the log ends) plus ``route_margin_m``.
+1. The needed length is ``max(speed, ROUTE_MIN_SPEED) x route_ahead_s`` plus
+   ``route_margin_m``, from the current speed only. (It was the arc length of the ego's logged
+   path over the next ``route_ahead_s``: the route lines' lengths then told a learner how far
+   the ego would drive, correlation 0.9999 with the logged 3 s travel.)
 2. Candidate current lanes are vehicle/bus lanes (bike lanes never) whose centerline near the
    ego is aligned with its heading (within 60 deg); those within ``TIE_M`` of the nearest are kept,
    since lanes overlap where they split.
@@ -37,6 +39,7 @@ from riskmap.scene import Lane, Scene, SceneError
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
 ROUTE_BEHIND_M = 10.0  # m of reference line kept behind the ego
+ROUTE_MIN_SPEED = 10.0  # m/s: the route reaches at least this speed x route_ahead_s ahead
 TIE_M = 1.5  # m: aligned lanes this close to the nearest one are all current-lane candidates
 ALIGN_COS = float(np.cos(np.deg2rad(60.0)))
 TURN_PENALTY = 0.01  # m of mean distance per radian of total turning (tie-breaker)
@@ -168,11 +171,8 @@ def _route(scene: Scene, k: int, route_ahead_s: float, route_margin_m: float) ->
     fut = np.flatnonzero(tr.valid[e, k + 1 :]) + k + 1
     path_xy = np.concatenate([ego_xy[None], tr.states[e, fut, :2]])
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_xy, axis=0), axis=1))])
-    t_fut = np.concatenate([[0.0], scene.timestamps[fut] - scene.timestamps[k]])
-    if t_fut[-1] >= route_ahead_s - 1e-6:
-        ahead = float(np.interp(route_ahead_s, t_fut, arc))
-    else:  # the log ends first: extrapolate at the current speed
-        ahead = max(arc[-1], float(np.hypot(*tr.states[e, k, 3:5])) * route_ahead_s)
+    # the length from the current speed, never from the logged future (which it would leak)
+    ahead = max(float(np.hypot(*tr.states[e, k, 3:5])), ROUTE_MIN_SPEED) * route_ahead_s
     need = ahead + route_margin_m
     fit_xy = path_xy[arc <= need]
 
@@ -235,8 +235,8 @@ def extract_request(
         radius: m around the ego for agents, lanes, crosswalks, lights and static obstacles.
         history: frames of history, ending at k (at most 16); only valid frames become rows,
             ``t`` relative to frame k, the ego's last row at ``t == 0``.
-        route_ahead_s, route_margin_m: the route covers the ego's logged path over
-            ``route_ahead_s`` plus ``route_margin_m`` (see the module docstring).
+        route_ahead_s, route_margin_m: the route reaches ``max(speed, ROUTE_MIN_SPEED) x
+            route_ahead_s`` plus ``route_margin_m`` ahead (see the module docstring).
         num_samples: ``options.num_samples``.
 
     Returns:

@@ -679,3 +679,26 @@ def test_synthetic_lyft_scene_interval_out_of_range(tmp_path: Path) -> None:
     _write_synthetic_zarr(tmp_path / "s.zarr", scene_frames=(0, 9))
     with pytest.raises(SceneError, match=r"s\.zarr/scenes: frame_index_interval \[0, 9\)"):
         read_lyft_zarr(tmp_path / "s.zarr")
+
+
+def test_route_length_does_not_depend_on_the_logged_future(sensor_scene: Scene) -> None:
+    """The route lines reach max(speed, 10 m/s) x 3 s + 30 m from the current speed alone: with
+    the ego's logged future replaced by a stop where it is, route[0] is as long (its length had
+    tracked the logged 3 s travel, correlation 0.9999: a leak into every learner)."""
+    import copy
+
+    from riskmap.extract import ROUTE_BEHIND_M
+
+    k = frames_with_history(sensor_scene)[0]
+    stopped = copy.deepcopy(sensor_scene)
+    e = stopped.tracks.ego_index
+    stopped.tracks.states[e, k + 1 :, :2] = stopped.tracks.states[e, k, :2]
+
+    def length(scene: Scene) -> float:
+        line = np.asarray(extract_request(scene, k)["map"]["route"][0]["centerline"])
+        return float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+
+    speed = float(np.hypot(*sensor_scene.tracks.states[e, k, 3:5]))
+    want = max(speed, 10.0) * 3.0 + 30.0 + ROUTE_BEHIND_M
+    assert length(stopped) == pytest.approx(length(sensor_scene), abs=1.0)
+    assert want - ROUTE_BEHIND_M - 1.0 <= length(sensor_scene) <= want + 1.0
