@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from riskmap.contract import AGENT_TYPES, LIGHT_STATES, MAX_HISTORY_ROWS
+from riskmap.geometry.polyline import segment_distance
 from riskmap.scene import Lane, Scene, SceneError
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
@@ -51,24 +52,12 @@ DRIVABLE = ("vehicle", "bus")
 # ---------------------------------------------------------------------------------------------
 # Polyline helpers (all (P, 2) map frame, metres)
 # ---------------------------------------------------------------------------------------------
-def _segment_distance(
-    points: NDArrayF64, a: NDArrayF64, b: NDArrayF64
-) -> tuple[NDArrayF64, NDArrayF64]:
-    """Distances of points (M, 2) to segments a->b (S, 2): (M, S) distance and (M, S) fraction."""
-    ab = b - a
-    ab2 = np.maximum(np.einsum("sd,sd->s", ab, ab), 1e-12)
-    ap = points[:, None, :] - a[None]
-    u = np.clip(np.einsum("msd,sd->ms", ap, ab) / ab2, 0.0, 1.0)
-    closest = a[None] + u[..., None] * ab[None]
-    return np.linalg.norm(points[:, None, :] - closest, axis=-1), u
-
-
 def _project(points: NDArrayF64, line: NDArrayF64) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
     """Project points (M, 2) on a polyline (P, 2).
 
     Returns distance (M,) m, station along the line (M,) m, segment heading (M,) rad.
     """
-    d, u = _segment_distance(points, line[:-1], line[1:])
+    d, u = segment_distance(points, line[:-1], line[1:])
     seg = np.argmin(d, axis=1)
     rows = np.arange(points.shape[0])
     delta = np.diff(line, axis=0)
@@ -103,7 +92,7 @@ def _min_distance(xy: NDArrayF64, poly: NDArrayF64, closed: bool) -> float:
     """Distance (m) from point xy (2,) to the polyline or (closed) polygon outline poly (P, 2)."""
     b = np.roll(poly, -1, axis=0) if closed else poly[1:]
     a = poly if closed else poly[:-1]
-    return float(_segment_distance(xy[None], a, b)[0].min())
+    return float(segment_distance(xy[None], a, b)[0].min())
 
 
 def _nearest_on_lines(xy: NDArrayF64, lines: list[NDArrayF64]) -> tuple[NDArrayF64, NDArrayF64]:
@@ -113,7 +102,7 @@ def _nearest_on_lines(xy: NDArrayF64, lines: list[NDArrayF64]) -> tuple[NDArrayF
     b = np.concatenate([ln[1:] for ln in lines])
     counts = np.array([len(ln) - 1 for ln in lines])
     owner = np.repeat(np.arange(len(lines)), counts)
-    d = _segment_distance(xy[None], a, b)[0][0]
+    d = segment_distance(xy[None], a, b)[0][0]
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     best = np.lexsort((d, owner))[first]  # per line, its segment nearest to xy
     delta = b[best] - a[best]

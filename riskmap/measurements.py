@@ -34,6 +34,7 @@ from riskmap.context import DrivingContext
 from riskmap.contract import DT, TRAJECTORY_STEPS
 from riskmap.geometry.footprint import CircleFootprint
 from riskmap.geometry.polygon import pad_polygons, signed_distance
+from riskmap.geometry.polyline import segment_distance
 from riskmap.lattice import Lattice
 from riskmap.prediction import Prediction
 from riskmap.types import NDArrayBool, NDArrayF32, NDArrayF64, NDArrayInt
@@ -299,12 +300,8 @@ def _route_segments(ctx: DrivingContext) -> tuple[NDArrayF64, NDArrayF64]:
         p = np.concatenate([ln[:-1] for ln in lanes])  # (K, 2)
         q = np.concatenate([ln[1:] for ln in lanes])
         which = np.concatenate([np.full(len(ln) - 1, i) for i, ln in enumerate(lanes)])
-        d = q - p
-        t = np.clip(
-            -np.einsum("kc,kc->k", p, d) / np.maximum(np.einsum("kc,kc->k", d, d), 1e-12), 0, 1
-        )
-        dist = np.hypot(*(p + t[:, None] * d).T)
-        aligned = np.abs(np.arctan2(d[:, 1], d[:, 0])) <= OWN_LANE_RAD
+        dist = segment_distance(np.zeros((1, 2)), p, q)[0][0]  # (K,) from the ego
+        aligned = np.abs(np.arctan2(q[:, 1] - p[:, 1], q[:, 0] - p[:, 0])) <= OWN_LANE_RAD
         own = np.unique(which[(dist <= OWN_LANE_M) & aligned])
         keep = np.isin(which, own)
         starts.append(p[keep])

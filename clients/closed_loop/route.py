@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from riskmap.extract import _concat, _project, _slice
+from riskmap.geometry.polyline import segment_distance
 from riskmap.scene import Lane
 from riskmap.types import NDArrayBool, NDArrayF64
 
@@ -156,15 +157,7 @@ class RouteLanes:
         the route's edges (inf without any)."""
         if len(self.seg_a) == 0:
             return math.inf
-        ab = self.seg_b - self.seg_a  # (N, 2)
-        t = np.clip(
-            np.einsum("nc,nc->n", xy - self.seg_a, ab)
-            / np.maximum(np.einsum("nc,nc->n", ab, ab), 1e-12),
-            0.0,
-            1.0,
-        )
-        d = xy - (self.seg_a + t[:, None] * ab)
-        return float(np.sqrt(np.min(np.einsum("nc,nc->n", d, d))))
+        return float(segment_distance(np.asarray(xy)[None], self.seg_a, self.seg_b)[0].min())
 
     @classmethod
     def build(cls, lanes: dict[str, Lane], route_edges: Sequence[str]) -> RouteLanes:

@@ -25,6 +25,26 @@ def dedupe_points(points: NDArrayF64, eps: float = DEDUPE_EPS) -> NDArrayF64:
     return points[keep]
 
 
+def segment_distance(
+    points: NDArrayF64, a: NDArrayF64, b: NDArrayF64
+) -> tuple[NDArrayF64, NDArrayF64]:
+    """Distances of points to segments, metres, any one frame.
+
+    Args:
+        points: (M, 2) points.
+        a, b: (S, 2) segment starts and ends.
+
+    Returns:
+        (M, S) distances and (M, S) fractions along each segment of the closest point.
+    """
+    ab = b - a
+    ab2 = np.maximum(np.einsum("sd,sd->s", ab, ab), 1e-12)
+    ap = points[:, None, :] - a[None]
+    u = np.clip(np.einsum("msd,sd->ms", ap, ab) / ab2, 0.0, 1.0)
+    closest = a[None] + u[..., None] * ab[None]
+    return np.linalg.norm(points[:, None, :] - closest, axis=-1), u
+
+
 def arc_length(points: NDArrayF64) -> NDArrayF64:
     """Cumulative arc length (P,) in metres of a polyline (P, 2), starting at 0."""
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
