@@ -13,6 +13,7 @@ Frames and units: one metric map frame, metres, seconds, radians (CCW from +x), 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,6 +24,39 @@ from riskmap.contract import DT, MAX_HISTORY_ROWS
 from riskmap.types import NDArrayF64
 
 MAX_CURVATURE = 0.25  # 1/m: the tightest turn a tracking-executed ego makes (4 m radius)
+# a plan whose first row stands still is executed as a stop at up to this deceleration: its
+# speed change over the next step (0 -> 0) said "keep the speed", and an ego creeping at
+# 0.5 m/s onto a red line kept creeping through fallback after fallback (turns seed 3, lag)
+STOPPED_MPS = 0.05
+STOP_BRAKE_MPS2 = 8.0
+
+
+def tracking_move(
+    x: float,
+    y: float,
+    yaw: float,
+    v: float,
+    speed_step: float,
+    plan_turn: float,
+    plan_dist: float,
+    row_speed: float,
+) -> tuple[float, float, float, float]:
+    """One step (``DT``) of an ego executing a plan as a tracking controller, from its true pose
+    ``(x, y, yaw)`` (m, rad) and speed ``v`` (m/s): the speed changed by the plan's
+    ``speed_step`` (m/s, at least 0; a plan stopped at its first row, ``row_speed`` at most
+    ``STOPPED_MPS``, brakes at up to ``STOP_BRAKE_MPS2``), moved at the mean of the two speeds
+    along the plan's path, turning at the plan's curvature ``plan_turn / plan_dist`` (rad over
+    m; at most ``MAX_CURVATURE``, 0 when the plan does not move) for the distance it travels: a
+    car turns only as it moves. Returns the new ``(x, y, yaw, v)``."""
+    v_new = max(v + speed_step, 0.0)
+    if row_speed <= STOPPED_MPS:
+        v_new = max(v - STOP_BRAKE_MPS2 * DT, 0.0)
+    step = 0.5 * (v + v_new) * DT
+    curvature = plan_turn / plan_dist if plan_dist > 1e-6 else 0.0
+    dyaw = max(-MAX_CURVATURE, min(MAX_CURVATURE, curvature)) * step
+    mid = yaw + 0.5 * dyaw
+    return x + step * math.cos(mid), y + step * math.sin(mid), yaw + dyaw, v_new
+
 
 # scripted agent: scene time t (s) -> (x, y, yaw, vx, vy) in the map frame
 AgentScript = Callable[[float], tuple[float, float, float, float, float]]
@@ -261,18 +295,15 @@ def run_loop(
             responses.append(response)
         if execution == "tracking":
             nxt = response["trajectory"][1]
-            _, x, y, yaw, v, _ = truth[-1]
-            v_new = max(v + (nxt[4] - row[4]), 0.0)
-            if row[4] <= 0.05:  # stopped by its first row: a stop, not "keep the speed"
-                v_new = max(v - 8.0 * DT, 0.0)
-            step = 0.5 * (v + v_new) * DT
-            # the plan's curvature over the step (rows 1 -> 2), turned for the distance moved
-            ds = float(np.hypot(nxt[1] - row[1], nxt[2] - row[2]))
-            dyaw = float(np.angle(np.exp(1j * (nxt[3] - row[3]))))
-            curv = np.clip(dyaw / ds, -MAX_CURVATURE, MAX_CURVATURE) if ds > 1e-6 else 0.0
-            yaw_new = yaw + float(curv) * step
-            mid = 0.5 * (yaw + yaw_new)
-            x_new, y_new = x + step * np.cos(mid), y + step * np.sin(mid)
+            _, x, y, yaw, v, _ = (float(c) for c in truth[-1])
+            # the plan's speed change and curvature over one step (rows 1 -> 2)
+            x_new, y_new, yaw_new, v_new = tracking_move(
+                x, y, yaw, v,
+                speed_step=float(nxt[4] - row[4]),
+                plan_turn=math.remainder(float(nxt[3] - row[3]), math.tau),
+                plan_dist=math.hypot(nxt[1] - row[1], nxt[2] - row[2]),
+                row_speed=float(row[4]),
+            )  # fmt: skip
             new = np.array([[round(now + DT, 10), x_new, y_new, yaw_new, v_new, row[5]]])
         else:
             new = np.array([[round(now + DT, 10), row[1], row[2], row[3], row[4], row[5]]])

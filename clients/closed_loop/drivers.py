@@ -14,6 +14,7 @@ import numpy as np
 
 from clients.closed_loop.config import BLIND_SPEED, DT, FALLBACK_DECEL, EpisodeConfig
 from clients.closed_loop.route import yaw_to_compass
+from riskmap.kinematic import tracking_move
 from riskmap.types import NDArrayF64
 
 if TYPE_CHECKING:
@@ -255,39 +256,26 @@ def command(ep: Any, order: Order) -> tuple[NDArrayF64, float]:
     return np.array([x, y, yaw, v * math.cos(yaw), v * math.sin(yaw)]), speed
 
 
-MAX_CURVATURE = 0.25  # 1/m: the tightest turn the executed ego makes (a 4 m radius)
-# a plan whose first row stands still is executed as a stop at up to this deceleration: its
-# speed change over the next step (0 -> 0) said "keep the speed", and an ego creeping at
-# 0.5 m/s onto a red line kept creeping through fallback after fallback (turns seed 3, lag)
-STOPPED_MPS = 0.05
-STOP_BRAKE_MPS2 = 8.0
-
-
 def tracking_step(order: Order, state: NDArrayF64) -> tuple[float, float, float, float]:
     """The next pose and speed ``(x, y, yaw, v)`` (m, rad, m/s) of an ego at true ``state``
-    ``[x, y, yaw, vx, vy]`` executing ``order`` as a tracking controller: its speed changed by
-    ``order.speed_step`` (at least 0), moved ``DT`` at the mean of the two speeds along the
-    plan's path, i.e. turning at the plan's curvature over this step (its turn from
-    ``order.origin`` to the row over the distance between them, at most ``MAX_CURVATURE``) for
-    the distance it travels; a plan already stopped at its first row brakes the ego at up to
-    ``STOP_BRAKE_MPS2``. A car turns only as it moves: the plan's yaw change applied as
-    such turned a creeping ego by whatever a plan's first row said (a fallback's 0.28 rad at
-    4 cm of travel; closed loop ``random`` seed 8)."""
+    ``[x, y, yaw, vx, vy]`` executing ``order`` as a tracking controller
+    (:func:`riskmap.kinematic.tracking_move`, the kinematic loop's executor too): its speed
+    changed by ``order.speed_step``, turning at the plan's curvature from ``order.origin`` to
+    the row for the distance it travels, braking when the plan is stopped at its first row. A
+    car turns only as it moves: the plan's yaw change applied as such turned a creeping ego by
+    whatever a plan's first row said (a fallback's 0.28 rad at 4 cm of travel; closed loop
+    ``random`` seed 8)."""
     assert order.origin is not None and order.speed_step is not None
     tx, ty, tyaw, tvx, tvy = (float(c) for c in state[:5])
-    v_true = math.hypot(tvx, tvy)
-    v = max(v_true + order.speed_step, 0.0)
-    if float(order.row[4]) <= STOPPED_MPS:  # the plan is stopped by its first row: brake
-        v = max(v_true - STOP_BRAKE_MPS2 * DT, 0.0)
-    dyaw_plan = math.remainder(float(order.row[3]) - float(order.origin[2]), math.tau)
-    ds_plan = math.hypot(
-        float(order.row[1]) - order.origin[0], float(order.row[2]) - order.origin[1]
-    )
-    step = 0.5 * (v_true + v) * DT
-    curvature = dyaw_plan / ds_plan if ds_plan > 1e-6 else 0.0
-    dyaw = max(-MAX_CURVATURE, min(MAX_CURVATURE, curvature)) * step
-    yaw, mid = tyaw + dyaw, tyaw + 0.5 * dyaw
-    return tx + step * math.cos(mid), ty + step * math.sin(mid), yaw, v
+    return tracking_move(
+        tx, ty, tyaw, math.hypot(tvx, tvy),
+        speed_step=order.speed_step,
+        plan_turn=math.remainder(float(order.row[3]) - float(order.origin[2]), math.tau),
+        plan_dist=math.hypot(
+            float(order.row[1]) - order.origin[0], float(order.row[2]) - order.origin[1]
+        ),
+        row_speed=float(order.row[4]),
+    )  # fmt: skip
 
 
 def relative_pose(
