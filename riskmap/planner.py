@@ -235,6 +235,12 @@ def target_speeds(ctx: DrivingContext, lat: Lattice) -> NDArrayF64:
     return profiles[lat.route_index]
 
 
+def _trajectory(lat: Lattice, i: int) -> NDArrayF64:
+    """Sample ``i`` of ``lat`` as the answer's rows: (30, 6) [t, x, y, yaw, v, a], ego frame,
+    t = 0.1 ... 3.0 s."""
+    return np.column_stack((T_GRID[1:], lat.xy[i, 1:], lat.yaw[i, 1:], lat.v[i, 1:], lat.a[i, 1:]))
+
+
 def plan(
     ctx: DrivingContext,
     prediction: Prediction | None = None,
@@ -290,9 +296,7 @@ def plan(
             )
     if np.any(valid):
         idx = int(np.argmin(np.where(valid, costs.cost, np.inf)))  # valid costs are finite
-        traj = np.column_stack(
-            (T_GRID[1:], lat.xy[idx, 1:], lat.yaw[idx, 1:], lat.v[idx, 1:], lat.a[idx, 1:])
-        )
+        traj = _trajectory(lat, idx)
         status = "ok"
     else:
         idx = -1
@@ -405,9 +409,7 @@ def plan_trajectory(
             valid=valid & np.isfinite(bound),
             selected_index=best,
             status="ok",
-            trajectory=np.column_stack(
-                (T_GRID[1:], lat.xy[best, 1:], lat.yaw[best, 1:], lat.v[best, 1:], lat.a[best, 1:])
-            ),
+            trajectory=_trajectory(lat, best),
             exclusions=exclusions,
             timing_ms={
                 "lattice": (t1 - t0) * 1e3,
@@ -451,9 +453,7 @@ def plan_trajectory(
     if not np.any(ok) or not part.cost[ok].min() < best_hi:  # no valid sample: plan's fallbacks
         return plan(ctx, pred, params, num_samples, lattice_config)
     best = int(rows[np.argmin(np.where(ok, part.cost, np.inf))])  # lowest index among ties
-    traj = np.column_stack(
-        (T_GRID[1:], lat.xy[best, 1:], lat.yaw[best, 1:], lat.v[best, 1:], lat.a[best, 1:])
-    )
+    traj = _trajectory(lat, best)
     t3 = time.perf_counter()
     return PlanResult(
         lattice=lat,
