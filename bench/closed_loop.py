@@ -154,7 +154,7 @@ def render_doc_section(doc: dict[str, Any]) -> str:
         f"{LAG.speed_noise_mps} m/s speed noise.",
         "",
     ]
-    for name in MODELS:
+    for name in doc["models"]:
         info = doc["models"].get(name) or {}
         train = (info.get("manifest") or {}).get("training") or {}
         step = f", training step {train['step']}" if "step" in train else ""
@@ -208,9 +208,23 @@ def _kinds(text: str) -> list[str]:
     return kinds
 
 
+def _models(text: str) -> list[str]:
+    names = [k.strip() for k in text.split(",") if k.strip()]
+    bad = [k for k in names if k not in MODELS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"--models takes some of {', '.join(MODELS)}: {text!r}")
+    return [m for m in MODELS if m in names]
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kinds", type=_kinds, default=list(KINDS), help="comma-separated (all)")
+    ap.add_argument(
+        "--models",
+        type=_models,
+        default=list(MODELS),
+        help="comma-separated models to run beside SUMO's driver (learned,hand-set)",
+    )
     ap.add_argument("--episodes", type=int, default=30, help="episodes per kind (30)")
     ap.add_argument("--quick", action="store_true", help=f"{QUICK_EPISODES} episodes per kind")
     ap.add_argument("--spare", type=int, default=3, help="extra candidate seeds per kind (3)")
@@ -296,11 +310,13 @@ def main(argv: list[str] | None = None) -> int:
         learned_env = {"RISKMAP_MODEL_DIR": args.model_dir} if args.model_dir else {}
         services: dict[str, LocalService] = {}
         try:
-            services["learned"] = LocalService.start(learned_env, log=Path(tmp) / "learned.log")
-            services["hand-set"] = LocalService.start(
-                {"RISKMAP_MODEL": "handset", "RISKMAP_MODEL_DIR": str(empty)},
-                log=Path(tmp) / "hand.log",
-            )
+            if "learned" in args.models:
+                services["learned"] = LocalService.start(learned_env, log=Path(tmp) / "learned.log")
+            if "hand-set" in args.models:
+                services["hand-set"] = LocalService.start(
+                    {"RISKMAP_MODEL": "handset", "RISKMAP_MODEL_DIR": str(empty)},
+                    log=Path(tmp) / "hand.log",
+                )
             for svc in services.values():
                 svc.wait_ready(READY_TIMEOUT_S, interval=0.3, request_timeout=2.0)
             for name, svc in services.items():
@@ -312,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
             for kind, block in kinds.items():
                 for seed in block["seeds"]:
                     for est in ESTIMATIONS:
-                        for name in MODELS:
+                        for name in args.models:
                             ns = _ns(
                                 args,
                                 kind,
@@ -331,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cache.cleanup()
     for block in kinds.values():  # rows in a fixed order: learned exact, lag, hand-set ...
-        for name in MODELS:
+        for name in args.models:
             for est in ESTIMATIONS:
                 block["runs"][f"{name}, {est}"] = {"episodes": []}
     for (kind, key, _), res in zip(jobs, results, strict=True):
