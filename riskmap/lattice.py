@@ -61,6 +61,9 @@ class LatticeConfig:
     min_accel: float = -8.0  # m/s^2
     max_lateral_accel: float = 6.0  # m/s^2
     max_heading_dev: float = 0.8  # rad between the motion and the reference line (cars don't crab)
+    # rad: a sample that ends at standstill ends at most this far off its line's heading, or
+    # no farther than the ego is off it now (plus 0.05 rad): see stop_heading_ok
+    stop_heading_dev: float = 0.1
     aspect: float = 1.6  # longitudinal profiles per lateral offset
 
 
@@ -247,6 +250,58 @@ def _lateral_lines(start: NDArrayF64, offsets: NDArrayF64, basis: LateralBasis) 
     for i, v in enumerate((x, xd, xdd)):
         out[i] = v[:, which].transpose(0, 2, 1, 3)
     return out
+
+
+STOP_MIN_TRAVEL_M = 0.5  # m: a stop's lateral quintic in arc length spans at least this
+
+
+def _stops_in_arc_length(
+    lat_prof: NDArrayF64,
+    start: NDArrayF64,
+    offsets: NDArrayF64,
+    lon_prof: NDArrayF64,
+    v_end: NDArrayF64,
+) -> None:
+    """Replace, in place, the lateral profiles of the longitudinal profiles that end at
+    standstill (``v_end == 0``) by quintics in arc length (Werling et al.'s low-speed form):
+    ``d(u)``, ``u = s - s0`` from (d0, d0/ds, d2d0/ds2) to (offset, 0, 0) at the profile's
+    travel ``L`` (at least ``STOP_MIN_TRAVEL_M``), then in time
+    ``d' = d_u s'``, ``d'' = d_uu s'^2 + d_u s''``. In time, the lateral and the longitudinal
+    motion both end at the stop and the heading there is the ratio of their last
+    decelerations: stop samples across half a lane ended 0.3-0.5 rad off their line, and a
+    closed-loop ego braking into a queue mid-lane-change stood 0.23 rad across the lane line
+    until traffic from behind hit it (``grid`` seed 9 under lag). In arc length the path's
+    slope is 0 where it stops: the stop ends along its line (at the offset's heading).
+
+    Args:
+        lat_prof: (3, R, n_d, n_long, 31) [d, d_dot, d_ddot], modified.
+        start: (R, 6) [s0, s0_dot, s0_ddot, d0, d0_dot, d0_ddot] per line.
+        offsets: (R, n_d) end offsets, m.
+        lon_prof: (3, R, n_long, 31) [s, s_dot, s_ddot].
+        v_end: (n_long,) end speeds (0: ends at standstill).
+    """
+    stops = np.flatnonzero(v_end == 0.0)
+    if not len(stops):
+        return
+    s, s_d, s_dd = (lon_prof[i][:, stops] for i in range(3))  # (R, J, 31)
+    sd0 = np.maximum(start[:, 1], 0.5)[:, None, None]  # (R, 1, 1) m/s
+    p0 = np.clip(start[:, 4, None, None] / sd0, -1.0, 1.0)  # dd/ds, (R, 1, 1)
+    q0 = np.clip((start[:, 5, None, None] - p0 * start[:, 2, None, None]) / sd0**2, -1.0, 1.0)
+    u_all = s - start[:, 0, None, None]  # (R, J, 31) m travelled
+    L = np.maximum(u_all[..., -1:], STOP_MIN_TRAVEL_M)  # (R, J, 1)
+    u = np.clip(u_all, 0.0, L)
+    coef = quintic_coefficients(
+        start[:, 3, None, None], p0, q0, offsets[:, None, :], L
+    )  # (R, J, n_d, 6)
+    k = np.arange(6)
+    up = u[..., None] ** k  # (R, J, 31, 6)
+    d = np.einsum("rjtk,rjdk->rdjt", up, coef)
+    d_u = np.einsum("rjtk,rjdk->rdjt", up[..., :5], coef[..., 1:] * k[1:])
+    d_uu = np.einsum("rjtk,rjdk->rdjt", up[..., :4], coef[..., 2:] * (k[2:] * (k[2:] - 1)))
+    sd, sdd = s_d[:, None], s_dd[:, None]  # (R, 1, J, 31)
+    lat_prof[0][:, :, stops] = d
+    lat_prof[1][:, :, stops] = d_u * sd
+    lat_prof[2][:, :, stops] = d_uu * sd**2 + d_u * sdd
 
 
 def grid_sizes(num_samples: int, num_routes: int, cfg: LatticeConfig) -> tuple[int, int]:
@@ -519,6 +574,7 @@ def _frenet_lattice(
     lon_prof = _longitudinal(
         start[:, 0, None], start[:, 1, None], start[:, 2, None], v_end, t_end, tp, held, run_on
     )  # (3, R, n_long, 31)
+    _stops_in_arc_length(lat_prof, start, offs_all, lon_prof, v_end)
     for r, ref in enumerate(refs):
         # the reference line is read once per longitudinal profile (s does not depend on i)
         ref_state[:, r] = ref.interpolate(lon_prof[0, r])  # (n_long, 31)
@@ -537,6 +593,7 @@ def _frenet_lattice(
             ref_state, lon_prof, lat_prof, xy, yaw, v, a, curv, jerk, excess, R, n_d, n_long,
             m, 0.0, max_curv, cfg.max_accel, cfg.min_accel, max_lat, cfg.max_heading_dev, DT,
         )  # fmt: skip
+        excess = _crooked_stops(yaw, v, ref_state[2][:, None, :, -1], refs, n_d, cfg, excess)
         return Lattice(
             xy=xy, yaw=yaw, v=v, a=a, curvature=curv, jerk=jerk, s=ss, d=dd,
             **_sample_labels(R, n_d, n_long, offs_all, v_end, stop_time, excess),
@@ -556,10 +613,61 @@ def _frenet_lattice(
         axis=1,
     )
     excess = np.where(direction_ok, excess, np.inf)  # reversing / crabbing: never
+    excess = _crooked_stops(yaw, v, ref_state[2][:, None, :, -1], refs, n_d, cfg, excess)
     return Lattice(
         xy=xy, yaw=yaw, v=v, a=a, curvature=curv, jerk=jerk, s=ss, d=dd,
         **_sample_labels(R, n_d, n_long, offs_all, v_end, stop_time, excess),
     )  # fmt: skip
+
+
+def stop_heading_ok(
+    yaw_end: NDArrayF64,
+    line_heading_end: NDArrayF64,
+    v_end: NDArrayF64,
+    now_dev: NDArrayF64,
+    max_dev: float,
+) -> NDArrayBool:
+    """(S,) samples that do not end at standstill crooked on their line.
+
+    A sample ending slower than 0.1 m/s must end within ``max(max_dev, now_dev + 0.05)`` rad
+    of its line's heading there. Lateral motion planned in time (the Frenet quintics) ends at
+    the stop with a heading set by the ratio of the lateral to the longitudinal deceleration,
+    not by the line: a stop sample across half a lane ended 0.3-0.5 rad off the line, and a
+    closed-loop ego braking into a queue mid-lane-change stood 0.23 rad across the lane line,
+    its rear in the next lane, until traffic from behind hit it (``grid`` seed 9 under lag).
+    An ego already off the line (standing across it) may stop as it is, never worse.
+
+    Args:
+        yaw_end: (S,) rad, each sample's last heading (ego frame).
+        line_heading_end: (S,) rad, its line's heading at its last station (ego frame).
+        v_end: (S,) m/s, its last speed.
+        now_dev: (S,) rad, |ego heading - line heading| at the ego's projection, per sample's line.
+        max_dev: rad.
+
+    Returns:
+        (S,) bool.
+    """
+    dev = np.abs(wrap_angle(yaw_end - line_heading_end))
+    return (v_end >= 0.1) | (dev <= np.maximum(max_dev, now_dev + 0.05))
+
+
+def _crooked_stops(
+    yaw: NDArrayF64,
+    v: NDArrayF64,
+    th_end: NDArrayF64,
+    refs: list[ReferenceLine],
+    n_d: int,
+    cfg: LatticeConfig,
+    excess: NDArrayF64,
+) -> NDArrayF64:
+    """``excess`` (S,) with the crooked stops (:func:`stop_heading_ok`) set to inf. ``yaw``,
+    ``v`` (S, 31); ``th_end`` (R, 1, n_long) the line heading at each profile's last station
+    (rad, ego frame), the same for every lateral offset."""
+    R, n_long = th_end.shape[0], th_end.shape[-1]
+    line_end = np.broadcast_to(th_end, (R, n_d, n_long)).reshape(-1)
+    now = np.repeat([heading_offset(ref) for ref in refs], n_d * n_long)
+    ok = stop_heading_ok(yaw[:, -1], line_end, v[:, -1], now, cfg.stop_heading_dev)
+    return np.where(ok, excess, np.inf)
 
 
 def _sample_labels(
@@ -655,6 +763,11 @@ def _lowspeed_lattice(
     slide = np.abs(wrap_angle(np.arctan2(step[..., 1], step[..., 0]) - mid))
     along = np.all((dist < 1e-3) | ((slide < 0.3) & (turn <= max_curv * dist * 1.2 + 1e-3)), axis=1)
     ok = np.all(v[:, 1:] >= -0.2, axis=1) & along  # never reversing, sliding or doubling back
+    line_end = np.concatenate(
+        [ref.interpolate(ss[r * per : (r + 1) * per, -1])[2] for r, ref in enumerate(refs)]
+    )  # (S,) rad
+    now = np.repeat([heading_offset(ref) for ref in refs], per)
+    ok &= stop_heading_ok(yaw[:, -1], line_end, v[:, -1], now, cfg.stop_heading_dev)
     excess = np.where(ok, excess, np.inf)
     return Lattice(
         xy=xy, yaw=yaw, v=np.ascontiguousarray(v), a=np.ascontiguousarray(a), curvature=curv,

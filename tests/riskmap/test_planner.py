@@ -365,3 +365,58 @@ def test_target_speed_profile_is_one_per_line_and_rises_out_of_a_curve() -> None
     assert np.all(vt == vt[:1])  # one profile for all samples of the line
     assert vt[0, -1] > vt[0, 0] + 2.0 and np.all(np.diff(vt[0]) >= -1e-9)
     assert plan(ctx, num_samples=100).trajectory[-1, 4] > 1.0  # it moves on
+
+
+def test_a_stop_is_planned_in_the_lane_the_ego_is_in() -> None:
+    """Stops onto the next lane's line are flagged; stops in the ego's lane are not; half-way
+    across both lanes' stops are allowed."""
+    from riskmap.lattice import sample_lattice
+    from riskmap.planner import lane_change_stops
+
+    def lattice(shift: float) -> object:
+        doc = straight_road(lanes=2, ego_speed=8.0)
+        for row in doc["ego"]["states"]:
+            row[2] += shift
+        return sample_lattice(DrivingContext.from_request(parse_request(doc)), 200)
+
+    lat = lattice(0.0)
+    flagged = lane_change_stops(lat)
+    stops = lat.v[:, -1] < 0.1
+    far = np.abs(lat.d[:, 0]) > 0.5 * LANE_WIDTH  # the neighbour lane's line
+    assert stops.any() and far.any() and (stops & ~far).any()
+    assert np.array_equal(flagged, stops & far)  # exactly the stops into the other lane
+    assert not lane_change_stops(lattice(0.5 * LANE_WIDTH)).any()  # half-way: either lane
+
+
+@pytest.mark.parametrize(
+    ("y0", "vy", "lead0", "lead1"),
+    [(1.2, 2.0, 16.0, 18.0), (1.0, 1.5, 15.0, 17.0), (0.6, 1.2, 14.0, 16.0)],
+)
+def test_a_stop_mid_lane_change_ends_along_the_lane(
+    y0: float, vy: float, lead0: float, lead1: float
+) -> None:
+    """Braking into queues in both lanes half-way through a lane change (8 m/s, drifting left
+    at 1.2-2 m/s): every stop sample ends along its line, and the plan's stop too (they ended
+    0.3-0.7 rad across the road with lateral motion planned in time)."""
+    from riskmap.lattice import sample_lattice
+    from riskmap.synthetic import _rows
+
+    doc = straight_road(
+        lanes=2,
+        ego_speed=8.0,
+        agents=[
+            {"x": lead0, "y": 0.0, "vx": 0.0, "vy": 0.0},
+            {"x": lead1, "y": LANE_WIDTH, "vx": 0.0, "vy": 0.0},
+        ],
+    )
+    heading = float(np.arctan2(vy, 8.0))
+    doc["ego"]["states"] = _rows(0.0, y0, heading, 8.0, vy, 16, (0.0, 0.0), 0.0)
+    ctx = DrivingContext.from_request(parse_request(doc))
+    lat = sample_lattice(ctx, 400)
+    stops = (lat.v[:, -1] < 0.1) & lat.feasible
+    assert stops.any()
+    # the road runs along +x of the map: ego-frame yaw + heading is the road-frame heading
+    assert np.all(np.abs(wrap_angle(lat.yaw[stops, -1] + heading)) < 1e-6)
+    traj = _ego_traj(doc)
+    assert traj[-1, 4] < 0.1  # it stops behind the queue
+    assert abs(wrap_angle(traj[-1, 3] + heading)) < 0.02, traj[-1]
