@@ -230,3 +230,27 @@ def test_checks_catch_a_blind_driver(tmp_path: Path) -> None:
     ]
     assert all(Path(p).read_bytes()[:4] == b"\x89PNG" for p in blind["failure_drawings"])
     assert sumo["failure_drawings"] == []
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(bool(SUMO_MISSING), reason=f"SUMO is not importable: {SUMO_MISSING}")
+def test_braking_into_a_queue_mid_lane_change_leaves_no_rear_in_the_next_lane(
+    handset_service: str,
+) -> None:
+    """``grid`` seed 9 under lag: the ego changes lanes at 8 m/s and must brake into a queue.
+    Its stops used to end 0.2-0.3 rad across the lane line (lateral motion planned in time),
+    and a car from behind in the next lane hit the ego's rear at 13.7 s."""
+    cfg = sl.EpisodeConfig(
+        seed=9,
+        kind="grid",
+        driver="service",
+        url=handset_service,
+        duration_s=16.0,
+        speed_from_positions=True,
+        position_noise_m=0.1,
+        speed_noise_mps=0.2,
+    )
+    (ep,) = sl.run_episodes([cfg])
+    assert "error" not in ep, ep.get("error")
+    assert ep["ran_all_steps"] and ep["progress_m"] > 30.0
+    assert not ep["collision"], ep["collision_events"]
