@@ -31,7 +31,7 @@ import numpy as np
 
 from riskmap import _kernels
 from riskmap.context import DrivingContext
-from riskmap.contract import DT, TRAJECTORY_STEPS
+from riskmap.contract import AGENT_TYPES, DT, TRAJECTORY_STEPS, AgentType
 from riskmap.geometry.footprint import CircleFootprint
 from riskmap.geometry.polygon import pad_polygons, signed_distance
 from riskmap.geometry.polyline import segment_distance
@@ -52,6 +52,12 @@ STOP_LINE_MIN_FACING = 0.5  # cos of the largest angle between the ego heading a
 BLOCK_ELEMENTS = 1 << 21  # elements per block of a gate's temporaries (8 MB of float32)
 PAIR_BLOCK = 1 << 12  # (sample, step, agent) triples integrated per block (x modes): 4096
 # (<= 24576 pairs) ran 26 % faster than 32768 in numpy (smaller temporaries), same values
+# m: a cyclist or pedestrian counts this much larger on every side in the collision
+# probability, so that the ego passes one with room (rules ask 1-1.5 m) instead of at contact:
+# a closed-loop ego overtook a cyclist in a left turn 0.14 m from its side, and the cyclist's
+# turn closed the gap (``grid`` seed 2, both estimations)
+VRU_CLEARANCE_M = 0.5
+VRU_TYPES = (AgentType.pedestrian, AgentType.cyclist)
 GATE_SIGMAS = 3.5  # agent Gaussians are ignored beyond this many sigmas from the footprint
 RED, YELLOW = 0, 1  # LIGHT_STATES codes
 # When a red or yellow stop line binds (crossing it is a hard constraint): a red line while the
@@ -700,6 +706,14 @@ def collision_probability(
     return -np.expm1(setup.log_free(np.flatnonzero(live)).reshape(S, T))
 
 
+def collision_half_extents(ctx: DrivingContext) -> NDArrayF64:
+    """(N, 2) [half length, half width] of each agent as the collision probability takes it,
+    m: its box, plus ``VRU_CLEARANCE_M`` on every side for pedestrians and cyclists."""
+    codes = [AGENT_TYPES.index(t) for t in VRU_TYPES]
+    vru = np.isin(ctx.agent_types, codes)  # (N,)
+    return ctx.agent_sizes / 2 + np.where(vru, VRU_CLEARANCE_M, 0.0)[:, None]
+
+
 @dataclass
 class CollisionSetup:
     """What :func:`collision_probability` prepares once per lattice and prediction: the
@@ -767,7 +781,7 @@ class CollisionSetup:
         if N == 0 or not np.any(box):
             return None
         ego_half = (float(ctx.ego_size[0]) / 2, float(ctx.ego_size[1]) / 2)
-        agent_half = ctx.agent_sizes / 2  # (N, 2)
+        agent_half = collision_half_extents(ctx)  # (N, 2)
         reach_geom = np.hypot(*ego_half) + np.hypot(agent_half[:, 0], agent_half[:, 1])  # (N,)
         # mixture-level bounding circle per (agent, step)
         centre = np.einsum("nm,nmtk->ntk", pred.probs, pred.mu)  # (N, T, 2)

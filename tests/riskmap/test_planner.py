@@ -420,3 +420,29 @@ def test_a_stop_mid_lane_change_ends_along_the_lane(
     traj = _ego_traj(doc)
     assert traj[-1, 4] < 0.1  # it stops behind the queue
     assert abs(wrap_angle(traj[-1, 3] + heading)) < 0.02, traj[-1]
+
+
+def _edge_gap(
+    traj: np.ndarray, x0: float, y0: float, vx: float, size: tuple[float, float]
+) -> float:
+    """Least box-to-box gap (m, axis-aligned: the road is straight) between the plan's ego
+    (4.8 x 2.0) and an agent moving at vx along +x from (x0, y0), over the plan's steps."""
+    ax = x0 + vx * traj[:, 0]
+    dx = np.abs(traj[:, 1] - ax) - (2.4 + size[0] / 2)
+    dy = np.abs(traj[:, 2] - y0) - (1.0 + size[1] / 2)
+    return float(np.min(np.hypot(np.maximum(dx, 0.0), np.maximum(dy, 0.0))))
+
+
+def test_a_cyclist_is_passed_with_room_or_followed() -> None:
+    """A cyclist at the right edge of a one-lane road: the ego never comes within
+    VRU_CLEARANCE_M of it; the same-sized agent typed a vehicle is passed closer (the
+    clearance is what keeps the ego off)."""
+    from riskmap.measurements import VRU_CLEARANCE_M
+
+    gaps = {}
+    for kind in ("cyclist", "vehicle"):
+        agent = {"x": 8.0, "y": -1.0, "vx": 4.0, "vy": 0.0, "length": 1.8, "width": 0.65}
+        doc = straight_road(lanes=1, ego_speed=8.0, agents=[{**agent, "type": kind}])
+        gaps[kind] = _edge_gap(_ego_traj(doc), 8.0, -1.0, 4.0, (1.8, 0.65))
+    assert gaps["cyclist"] >= VRU_CLEARANCE_M, gaps
+    assert gaps["vehicle"] < gaps["cyclist"], gaps
