@@ -31,6 +31,8 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--split", default="test")
     pl.add_argument("--riskmap", default="runs/cost/best.pt", help="learned risk heads")
     pl.add_argument("--bc", default=None, help="behaviour-cloning checkpoint (bc.pt)")
+    pl.add_argument("--chauffeurnet", default=None,
+                    help="ChauffeurNet (raster) checkpoint (chauffeurnet.pt)")  # fmt: skip
     pl.add_argument("--out", default="runs/eval/planner_eval.json")
     tb = sub.add_parser("tables", help="train the variants, evaluate, write the paper's tables")
     tb.add_argument("--config", default="model_export/configs/cost.json")
@@ -51,6 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     tb.add_argument("--bc-config", default="model_export/configs/bc_vec.json",
                     help="the BC-Vec training config")  # fmt: skip
+    tb.add_argument("--chauffeurnet", default=None,
+                    help="a trained ChauffeurNet (raster) checkpoint for Table I")  # fmt: skip
     tb.add_argument("--doc", default="docs/results.md")
     return p
 
@@ -85,17 +89,20 @@ def _planner(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from model_export.evaluate_planner import METRIC_KEYS, evaluate_methods
+    from model_export.evaluate_planner import METHOD_LABELS, METRIC_KEYS, evaluate_methods
 
     methods = {"constant_velocity": ("constant_velocity", None), "handset": ("handset", None)}
     if args.bc:
         methods["bc"] = ("bc", args.bc)
+    if args.chauffeurnet:
+        methods["chauffeurnet"] = ("chauffeurnet", args.chauffeurnet)
     if args.riskmap and Path(args.riskmap).exists():
         methods["riskmap"] = ("riskmap", args.riskmap)
     res = evaluate_methods(args.data, args.split, methods)
-    print(f"{'method':<20}" + "".join(f"{k:>14}" for k in METRIC_KEYS))
+    print(f"{'method':<30}" + "".join(f"{k:>14}" for k in METRIC_KEYS))
     for name, m in res.items():
-        print(f"{name:<20}" + "".join(f"{m[k]:>14.4f}" for k in METRIC_KEYS))
+        label = METHOD_LABELS.get(name, name)
+        print(f"{label:<30}" + "".join(f"{m[k]:>14.4f}" for k in METRIC_KEYS))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
     print(f"riskmap-eval: wrote {args.out}")
@@ -118,7 +125,8 @@ def _tables(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
     samples = {int(k): v for k, v in (t.split("=", 1) for t in args.samples)}
     real = dict(t.split("=", 1) for t in args.real)
     bc_cfg = json.loads(Path(args.bc_config).read_text(encoding="utf-8"))
-    doc = run_tables(base, args.runs, samples, real, f"{args.runs}/tables.json", bc_cfg)
+    doc = run_tables(base, args.runs, samples, real, f"{args.runs}/tables.json", bc_cfg,
+                     args.chauffeurnet)  # fmt: skip
     command = "riskmap-eval " + shlex.join(list(argv) if argv is not None else sys.argv[1:])
     plot = plot_tables(doc, str(Path(args.doc).parent / "img" / "stage2_tables.png"))
     md = (

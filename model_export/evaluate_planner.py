@@ -15,6 +15,10 @@ agent boxes, off-route rate, jerk). Methods:
   (:class:`model_export.train_cost.BCPlanner`) still loads. Its jerk is
   :func:`riskmap.metrics.jerk_from_positions` of those positions (it has no acceleration
   channel), yaw the heading of the motion between steps.
+- ``chauffeurnet``: the raster baseline ChauffeurNet (raster) (:mod:`model_export.chauffeurnet`),
+  scored as BC-Vec is (its top-scored mode as it comes out, jerk from the positions, yaw from
+  the motion); its rasters are drawn from the split's stored requests (or read from the
+  checkpoint's raster cache), so it needs the split's directory and name (``source``).
 
 Lattice methods pick the least-cost sample among the selectable ones (feasible, no hard
 constraint violated); a window with none takes the least-cost real sample (the share is
@@ -52,6 +56,14 @@ from riskmap.model_io import cost_params_from_outputs
 METRIC_KEYS = ("ade", "fde_lat", "fde_lon", "collision_1s", "collision_2s", "collision_3s",
                "off_route", "jerk")  # fmt: skip
 T = np.round(np.arange(1, 31) * 0.1, 10)
+METHOD_LABELS: dict[str, str] = {
+    "constant_velocity": "Constant velocity",
+    "handset": "Hand-set cost",
+    "bc": "BC-Vec",
+    "chauffeurnet": "ChauffeurNet (raster)",
+    "riskmap": "RiskMap (learned, Risk + TV)",
+}
+TABLE1_METHODS: tuple[str, ...] = tuple(METHOD_LABELS)  # Table I's rows, in order
 
 
 def select(costs: np.ndarray, valid: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, float]:
@@ -112,8 +124,16 @@ def _heading_of(xy: np.ndarray) -> np.ndarray:
     return np.where(still, 0.0, yaw)
 
 
-def plans(method: str, data: dict[str, np.ndarray], path: str | None = None) -> dict[str, Any]:
-    """The plans of one method on a split: ``xy`` (W, 30, 2), ``yaw`` (W, 30), ``accel`` or None."""
+def plans(
+    method: str,
+    data: dict[str, np.ndarray],
+    path: str | None = None,
+    source: tuple[str, str] | None = None,
+) -> dict[str, Any]:
+    """The plans of one method on a split: ``xy`` (W, 30, 2), ``yaw`` (W, 30), ``accel`` or None.
+
+    ``source``: the split's cost-data directory and split name (``chauffeurnet`` needs them to
+    draw its rasters from the windows' stored requests)."""
     if method == "constant_velocity":
         v0 = data["state"][:, 0].astype(np.float64)
         xy = np.stack((v0[:, None] * T[None], np.zeros((len(v0), 30))), axis=-1)
@@ -130,6 +150,13 @@ def plans(method: str, data: dict[str, np.ndarray], path: str | None = None) -> 
             with torch.no_grad():
                 xy = model(torch.from_numpy(data["context"]), torch.from_numpy(data["state"]))
             xy = xy.numpy().astype(np.float64)
+        return {"xy": xy, "yaw": _heading_of(xy), "accel": None, "no_selectable": 0.0}
+    if method == "chauffeurnet":
+        from model_export.chauffeurnet import plan_split
+
+        if source is None:
+            raise ValueError("chauffeurnet needs the split's directory and name (source)")
+        xy = plan_split(path, source[0], source[1], data)["xy"]  # type: ignore[arg-type]
         return {"xy": xy, "yaw": _heading_of(xy), "accel": None, "no_selectable": 0.0}
     # a learned cost: method "riskmap" or any variant name, path = its best.pt
     params = head_params(load_heads(path), data)  # type: ignore[arg-type]
@@ -164,7 +191,7 @@ def evaluate_methods(
     data = load_split(data_root, split)
     out = {}
     for name, (kind, path) in methods.items():
-        out[name] = metrics_of(plans(kind, data, path), data)
+        out[name] = metrics_of(plans(kind, data, path, (data_root, split)), data)
         out[name]["windows"] = float(len(data["index"]))
     return out
 
@@ -200,6 +227,7 @@ def run_tables(
     real_data: dict[str, str] | None = None,
     results_json: str = "runs/tables/tables.json",
     bc_config: dict[str, Any] | None = None,
+    chauffeurnet: str | None = None,
 ) -> dict[str, Any]:
     """Train every variant and the BC baseline, evaluate, and return the tables' numbers.
 
@@ -211,6 +239,8 @@ def run_tables(
         real_data: ``{name: cost-data dir}`` of real logs (their ``test`` split) for Table I.
         bc_config: the ``riskmap-train bc`` config of BC-Vec (its data and output dirs are
             replaced by the tables'); None: its defaults.
+        chauffeurnet: a trained ChauffeurNet (raster) checkpoint to evaluate beside them (not
+            retrained here: ``riskmap-train chauffeurnet``); None: no such row.
     """
     t0 = time.perf_counter()
     runs = Path(runs_dir)
@@ -230,6 +260,7 @@ def run_tables(
         "constant_velocity": ("constant_velocity", None),
         "handset": ("handset", None),
         "bc": ("bc", str(runs / "bc" / "bc.pt")),
+        **({"chauffeurnet": ("chauffeurnet", chauffeurnet)} if chauffeurnet else {}),
         **learned,
     }
     base_samples = json.loads((Path(root) / "manifest.json").read_text())["config"]["num_samples"]
@@ -238,11 +269,11 @@ def run_tables(
     for n, d in sorted((sample_data or {}).items()):
         by_samples[n] = evaluate_methods(d, "test", {"riskmap": learned["riskmap"]})
     results["samples"] = by_samples
+    table1 = [k for k in TABLE1_METHODS if k in methods]
     results["real"] = {
-        name: evaluate_methods(d, "test", {k: methods[k] for k in
-                                           ("constant_velocity", "handset", "bc", "riskmap")})
+        name: evaluate_methods(d, "test", {k: methods[k] for k in table1})
         for name, d in (real_data or {}).items()
-    }  # fmt: skip
+    }
     doc = {
         "created": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "machine": f"{platform.platform()}, {__import__('os').cpu_count()} CPUs, no GPU",
@@ -276,12 +307,7 @@ def tables_markdown(doc: dict[str, Any], command: str) -> str:
         "| method | ADE (m) | FDE lat (m) | FDE lon (m) | coll. 1 s (%) | coll. 2 s (%) "
         "| coll. 3 s (%) | off-route (%) | jerk (m/s^3) |\n|---|" + "---|" * len(keys1)
     )
-    names = {
-        "constant_velocity": "Constant velocity",
-        "handset": "Hand-set cost",
-        "bc": "BC-Vec",
-        "riskmap": "RiskMap (learned, Risk + TV)",
-    }
+    names = METHOD_LABELS
     out = [f"Made by `{command}` on {doc['created']} ({doc['machine']}), "
            f"{doc['wall_time_s']:.0f} s in all.", ""]  # fmt: skip
     m = doc["cost_data_manifest"]
@@ -294,12 +320,14 @@ def tables_markdown(doc: dict[str, Any], command: str) -> str:
         f"`{m['config']['predictor']}` (sha256 `{(m['predictor_sha256'] or '')[:16]}`)."
     )
     out += ["", "### Table I: comparison (synthetic test split)", "", head1]
-    for k in ("constant_velocity", "handset", "bc", "riskmap"):
-        out.append(_row(names[k], r["test"][k], keys1))
+    for k in TABLE1_METHODS:
+        if k in r["test"]:
+            out.append(_row(names[k], r["test"][k], keys1))
     for real, res in r.get("real", {}).items():
         out += ["", f"Real frames: `{real}`", "", head1]
-        for k in ("constant_velocity", "handset", "bc", "riskmap"):
-            out.append(_row(names[k], res[k], keys1))
+        for k in TABLE1_METHODS:
+            if k in res:
+                out.append(_row(names[k], res[k], keys1))
     keys2 = ("ade", "fde_lat", "fde_lon", "jerk")
     head2 = (
         "| variant | samples | ADE (m) | FDE lat (m) | FDE lon (m) | jerk (m/s^3) |\n"
@@ -334,8 +362,9 @@ def plot_tables(doc: dict[str, Any], path: str = "docs/img/stage2_tables.png") -
 
     test = doc["results"]["test"]
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
-    methods = [m for m in ("constant_velocity", "handset", "bc", "riskmap") if m in test]
-    names = {"constant_velocity": "CV", "handset": "hand-set", "bc": "BC-Vec", "riskmap": "RiskMap"}
+    methods = [m for m in TABLE1_METHODS if m in test]
+    names = {"constant_velocity": "CV", "handset": "hand-set", "bc": "BC-Vec",
+             "chauffeurnet": "ChauffeurNet", "riskmap": "RiskMap"}  # fmt: skip
     for ax, key, label in ((axes[0], "ade", "ADE (m)"), (axes[1], "collision_3s", "coll. 3 s")):
         ax.bar([names[m] for m in methods], [test[m][key] for m in methods], color="tab:blue")
         ax.set_title(f"Table I: {label}")

@@ -7,7 +7,8 @@ command runs data-parallel under ``torchrun --nproc_per_node=W -m model_export.t
 Stage 2: ``riskmap-train cost-data --config FILE`` precomputes lattice samples and measurements
 (:mod:`model_export.cost_data`), ``riskmap-train cost --config FILE`` trains the risk heads
 (:mod:`model_export.train_cost`), ``riskmap-train bc [--config FILE]`` the behaviour-cloning
-baseline BC-Vec (:mod:`model_export.bc_vec`).
+baseline BC-Vec (:mod:`model_export.bc_vec`), ``riskmap-train chauffeurnet [--config FILE]``
+its raster sibling ChauffeurNet (raster) (:mod:`model_export.chauffeurnet`).
 """
 
 from __future__ import annotations
@@ -41,6 +42,16 @@ def _parser() -> argparse.ArgumentParser:
     bc.add_argument("--out", default=None, help="output directory (default: the config's)")
     bc.add_argument("--epochs", type=int, default=None, help="override the config's epochs")
     bc.add_argument("--no-progress", action="store_true")
+    cn = sub.add_parser("chauffeurnet", help="train the raster baseline ChauffeurNet (raster)")
+    cn.add_argument("--config", default=None,
+                    help="JSON config (model_export/configs/chauffeurnet.json)")  # fmt: skip
+    cn.add_argument("--data", default=None, help="cost-data dir (default: the config's)")
+    cn.add_argument("--out", default=None, help="output directory (default: the config's)")
+    cn.add_argument("--epochs", type=int, default=None, help="override the config's epochs")
+    cn.add_argument("--max-train-windows", type=int, default=None, help="a seeded subset")
+    cn.add_argument("--max-val-windows", type=int, default=None, help="a seeded subset")
+    cn.add_argument("--threads", type=int, default=None, help="torch threads")
+    cn.add_argument("--no-progress", action="store_true")
     return p
 
 
@@ -82,6 +93,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         summary = train_bc_vec(bc_config_from_dict(data))
         keys = ("best_val_ade", "best_val_min_ade", "best_epoch", "untrained_val_ade",
                 "wall_time_s")  # fmt: skip
+        print(json.dumps({k: summary[k] for k in keys}))
+        return 0
+    if args.command == "chauffeurnet":
+        from model_export.chauffeurnet import chauffeurnet_config_from_dict, train_chauffeurnet
+
+        data = _json(args.config) if args.config else {}
+        for key, value in (("data_root", args.data), ("out_dir", args.out),
+                           ("epochs", args.epochs), ("max_train_windows", args.max_train_windows),
+                           ("max_val_windows", args.max_val_windows),
+                           ("threads", args.threads)):  # fmt: skip
+            if value is not None:
+                data[key] = value
+        if args.no_progress:
+            data["progress"] = False
+        summary = train_chauffeurnet(chauffeurnet_config_from_dict(data))
+        keys = ("best_val_ade", "best_val_min_ade", "best_epoch", "untrained_val_ade",
+                "prepare_s", "train_s", "wall_time_s")  # fmt: skip
         print(json.dumps({k: summary[k] for k in keys}))
         return 0
     from model_export.train_predictor import ConfigError, load_config, train

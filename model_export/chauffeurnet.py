@@ -1,0 +1,822 @@
+"""ChauffeurNet (raster): the bird's-eye-raster imitation baseline of Table I.
+
+The sibling of BC-Vec (:mod:`model_export.bc_vec`): the same stage-2 windows, the same output
+(``K`` trajectories of 30 positions at 0.1 s steps with a selection score each, the top-scored
+one taken as the network outputs it), the same loss (winner-takes-all ADE + score
+cross-entropy), but the scene is read from rasters drawn in the ego frame instead of vectors.
+
+Raster (:class:`RasterSpec`, defaults): 0.5 m per pixel, ``x`` from -12 m (behind) to +52 m
+(ahead), ``y`` from -24 m (right) to +24 m (left): ``(C, H, W) = (15, 128, 96)`` booleans. Row 0
+is the farthest ahead (``x = ahead_m - (r + 0.5) res``), column 0 the farthest left
+(``y = side_m - (c + 0.5) res``): the ego drives "up" the image. Channels (:data:`CHANNELS`):
+
+==================  ================================================================================
+``ego``             the ego's box at t = 0
+``ego_past``        its boxes at t = -0.5, -1.0, -1.5 s (the valid history rows)
+``agents_<t>``      every agent's box at t = 0, -0.5, -1.0, -1.5 s (one channel per time slice)
+``vru``             pedestrians and cyclists at t = 0 (they are also in ``agents_0.0``)
+``lanes``           the context lanes' centrelines within ``lane_reach_m`` (20 m) of the ego
+``route_main``      route line 0 (the ego's lane) from 10 m behind to 30 m ahead along it
+``route_other``     the other route lines (neighbour lanes), the same stretch
+``crosswalks``      crosswalk polygons, filled
+``obstacles``       static obstacle polygons, filled
+``stop_<state>``    stop lines whose light is red / yellow / green (unknown: not drawn)
+==================  ================================================================================
+
+A box marks the pixels whose centre lies inside it plus the pixel of its centre (a pedestrian
+narrower than a pixel still shows); a line marks every pixel it passes through (points every
+``res / 2`` along it); a polygon is filled and outlined. Everything is vectorised: boxes and
+polygons over patches of pixels around each of them at once (the inside test is
+:func:`riskmap.geometry.polygon.signed_distance`), lines over points sampled along all segments
+at once; the only Python loops are over channels and time slices.
+
+**What the rasters leave out, and why.** The stored requests of ``data/sumo`` were made before
+``riskmap.extract`` cut the route lines from the current speed: each route line ends at the
+ego's logged 3-s travel + 30 m, and ``map.lanes`` holds only the lanes that no route line uses,
+so beyond 30 m the end of the route *and the gap it leaves in the lanes* tell how far the ego
+drove. The route channels therefore stop 30 m ahead along each line
+(:data:`model_export.bc_vec.ROUTE_REACH_M`, what BC-Vec reads), and the lanes are drawn only
+within 20 m of the ego: on the validation split the part of a route line beyond 30 m of arc
+length comes within 20 m of the ego in 2.4 % of the windows (on curves), within 30 m in 19.6 %,
+so a 20 m disk leaves at most those 2.4 % a chance to see a successor lane the route did not
+reach. Agents, crosswalks, obstacles and stop lines do not depend on the future and fill the
+whole extent.
+
+Network (:class:`ChauffeurNet`): four stride-2 convolutions (5x5 then 3x3, batch norm, ReLU)
+to an 8 x 6 map, flattened, then an MLP that also reads the ego's speed, speed limit and
+measured acceleration (``state_features``, scaled as BC-Vec scales them) and outputs, per mode,
+the coefficients of BC-Vec's polynomial offsets on the constant-acceleration extrapolation
+(:func:`model_export.bc_vec.time_basis`) and a selection score.
+
+Training: ``riskmap-train chauffeurnet --config model_export/configs/chauffeurnet.json``. The
+rasters of each split are drawn once from the windows' stored requests
+(:meth:`riskmap.context.DrivingContext.from_request`, the service's context) and cached, packed
+8 pixels a byte, in ``raster_cache`` (:func:`split_rasters`); epochs unpack a batch at a time.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from model_export.bc_vec import (
+    DT,
+    HORIZON,
+    ROUTE_REACH_M,
+    load_arrays,
+    plot_curves,
+    time_basis,
+    wta_losses,
+)
+from riskmap.context import HISTORY_T, DrivingContext
+from riskmap.contract import AGENT_TYPES, LIGHT_STATES, AgentType, LightState
+from riskmap.geometry.polygon import box_corners, pad_polygons, signed_distance
+from riskmap.situation import HEAD_STATE_FEATURES, HEAD_STATE_SCALE
+
+HISTORY_SLICES_S: tuple[float, ...] = (0.0, -0.5, -1.0, -1.5)
+LIGHT_CHANNELS: dict[int, str] = {
+    LIGHT_STATES.index(LightState.red): "stop_red",
+    LIGHT_STATES.index(LightState.yellow): "stop_yellow",
+    LIGHT_STATES.index(LightState.green): "stop_green",
+}
+VRU_TYPES: tuple[int, ...] = (
+    AGENT_TYPES.index(AgentType.pedestrian),
+    AGENT_TYPES.index(AgentType.cyclist),
+)
+
+
+def channel_names(history_s: tuple[float, ...] = HISTORY_SLICES_S) -> tuple[str, ...]:
+    """The raster's channels in order (module docstring) for agent time slices ``history_s``."""
+    return (
+        "ego", "ego_past", *(f"agents_{t:.1f}" for t in history_s), "vru", "lanes",
+        "route_main", "route_other", "crosswalks", "obstacles", "stop_red", "stop_yellow",
+        "stop_green",
+    )  # fmt: skip
+
+
+CHANNELS: tuple[str, ...] = channel_names()
+
+
+# ---------------------------------------------------------------------------------------------
+# The rasteriser (numpy, vectorised)
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RasterSpec:
+    """Extent and content of the rasters (ego frame at t = 0: x forward, y left, metres)."""
+
+    resolution_m: float = 0.5
+    ahead_m: float = 52.0
+    behind_m: float = 12.0
+    side_m: float = 24.0  # each side
+    history_s: tuple[float, ...] = HISTORY_SLICES_S  # agent time slices (history grid times)
+    lane_reach_m: float = 20.0  # lanes drawn within this distance of the ego
+    route_ahead_m: float = 30.0  # route lines drawn up to this arc length ahead of the ego
+    route_behind_m: float = 10.0  # ... and from this far behind it
+
+    def __post_init__(self) -> None:
+        if self.route_ahead_m > ROUTE_REACH_M or self.lane_reach_m > ROUTE_REACH_M:
+            raise ValueError(
+                f"route lines and lanes are drawn within {ROUTE_REACH_M:g} m (ROUTE_REACH_M: "
+                "farther, the route's end and the lanes' gap leak the logged future)"
+            )
+        for t in self.history_s:
+            if not np.isclose(HISTORY_T, t).any():
+                raise ValueError(f"history slice {t} s is not a history grid time")
+        for v in (self.ahead_m + self.behind_m, 2 * self.side_m):
+            if abs(v / self.resolution_m - round(v / self.resolution_m)) > 1e-6:
+                raise ValueError("the extent must be a whole number of pixels")
+        if round(2 * self.side_m / self.resolution_m) % 8:
+            raise ValueError("the width in pixels must be a multiple of 8 (packed rasters)")
+
+    @property
+    def height(self) -> int:
+        return round((self.ahead_m + self.behind_m) / self.resolution_m)
+
+    @property
+    def width(self) -> int:
+        return round(2 * self.side_m / self.resolution_m)
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        return channel_names(self.history_s)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of one raster."""
+        return (len(self.channels), self.height, self.width)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["history_s"] = list(self.history_s)
+        return d
+
+
+def pixel_of(xy: np.ndarray, spec: RasterSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column (int64, same leading shape) of the pixel holding each point.
+
+    ``xy`` (..., 2) ego frame, metres. Rows count from the front edge (``x = ahead_m``) backwards,
+    columns from the left edge (``y = side_m``) rightwards; points outside the extent get
+    indices outside ``[0, H) x [0, W)``.
+    """
+    r = np.floor((spec.ahead_m - xy[..., 0]) / spec.resolution_m).astype(np.int64)
+    c = np.floor((spec.side_m - xy[..., 1]) / spec.resolution_m).astype(np.int64)
+    return r, c
+
+
+def pixel_centre(r: np.ndarray, c: np.ndarray, spec: RasterSpec) -> np.ndarray:
+    """(..., 2) ego-frame centres (metres) of pixels at rows ``r`` and columns ``c``."""
+    x = spec.ahead_m - (np.asarray(r) + 0.5) * spec.resolution_m
+    y = spec.side_m - (np.asarray(c) + 0.5) * spec.resolution_m
+    return np.stack(np.broadcast_arrays(x, y), axis=-1).astype(np.float64)
+
+
+def _mark(img: np.ndarray, r: np.ndarray, c: np.ndarray) -> None:
+    """Set ``img[r, c]`` (H, W) where the indices lie inside the image."""
+    ok = (r >= 0) & (r < img.shape[0]) & (c >= 0) & (c < img.shape[1])
+    img[r[ok], c[ok]] = True
+
+
+def draw_points(img: np.ndarray, xy: np.ndarray, spec: RasterSpec) -> None:
+    """Mark the pixels of points ``xy`` (K, 2) (ego frame, m) in ``img`` (H, W) bool."""
+    r, c = pixel_of(np.asarray(xy, dtype=np.float64).reshape(-1, 2), spec)
+    _mark(img, r, c)
+
+
+def densify(lines: list[np.ndarray], step_m: float) -> np.ndarray:
+    """Points along polylines, at most ``step_m`` apart.
+
+    Args:
+        lines: polylines (P_i, 2), any frame, metres (P_i >= 1).
+        step_m: the largest gap between consecutive points of one line.
+
+    Returns:
+        (K, 2) float64: every vertex and points evenly spaced on every segment, all lines
+        together (one pass over the concatenated segments).
+    """
+    lines = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in lines if len(p)]
+    if not lines:
+        return np.zeros((0, 2))
+    pts = np.concatenate(lines)
+    ends = np.cumsum([len(p) for p in lines]) - 1  # each line's last vertex
+    joins = np.ones(len(pts) - 1, dtype=bool)
+    joins[ends[:-1]] = False  # no segment from one line's end to the next one's start
+    a, b = pts[:-1][joins], pts[1:][joins]
+    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / step_m), 1).astype(np.int64)
+    seg = np.repeat(np.arange(len(a)), n)
+    f = (np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
+    return np.concatenate((a[seg] + f[:, None] * (b - a)[seg], pts[ends]))
+
+
+def draw_lines(
+    img: np.ndarray, lines: list[np.ndarray], spec: RasterSpec, reach_m: float | None = None
+) -> None:
+    """Mark every pixel the polylines (P_i, 2) (ego frame, m) pass through; with ``reach_m``
+    only their parts within that distance of the ego's origin."""
+    pts = densify(lines, spec.resolution_m / 2)
+    if reach_m is not None:
+        pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= reach_m]
+    draw_points(img, pts, spec)
+
+
+def fill_polygons(
+    img: np.ndarray, polygons: np.ndarray, mask: np.ndarray, spec: RasterSpec
+) -> None:
+    """Mark the pixels whose centre lies inside any polygon (even-odd rule).
+
+    Args:
+        img: (H, W) bool, modified in place.
+        polygons: (O, V, 2) padded vertices, ego frame, metres (:func:`pad_polygons`).
+        mask: (O, V) bool, real vertices.
+        spec: the raster.
+
+    Each polygon is tested on the pixels of its own bounding box, all polygons at once on
+    patches of the largest box's size (clipped to the image).
+    """
+    if not len(polygons):
+        return
+    big = np.where(mask[..., None], polygons, np.nan)
+    lo, hi = np.nanmin(big, axis=1), np.nanmax(big, axis=1)  # (O, 2)
+    r0, c0 = pixel_of(hi, spec)  # the front-left corner: least row, least column
+    r1, c1 = pixel_of(lo, spec)
+    H, W = img.shape
+    seen = (r1 >= 0) & (r0 < H) & (c1 >= 0) & (c0 < W)
+    if not seen.any():
+        return
+    r0, c0 = np.clip(r0, 0, H - 1), np.clip(c0, 0, W - 1)
+    r1, c1 = np.clip(r1, 0, H - 1), np.clip(c1, 0, W - 1)
+    polygons, r0, c0, r1, c1 = polygons[seen], r0[seen], c0[seen], r1[seen], c1[seen]
+    ph, pw = int((r1 - r0).max()) + 1, int((c1 - c0).max()) + 1
+    rr = r0[:, None, None] + np.arange(ph)[None, :, None]  # (O, ph, 1)
+    cc = c0[:, None, None] + np.arange(pw)[None, None, :]  # (O, 1, pw)
+    rr, cc = np.broadcast_arrays(rr, cc)  # (O, ph, pw)
+    own = (rr <= r1[:, None, None]) & (cc <= c1[:, None, None])
+    centres = pixel_centre(rr, cc, spec).reshape(-1, 2)
+    polys = np.repeat(polygons, ph * pw, axis=0)  # (O ph pw, V, 2)
+    inside = (signed_distance(centres, polys) <= 0.0).reshape(rr.shape) & own
+    _mark(img, rr[inside], cc[inside])
+
+
+def draw_boxes(img: np.ndarray, boxes: np.ndarray, spec: RasterSpec) -> None:
+    """Mark oriented boxes ``boxes`` (N, 5) [x, y, yaw, length, width] (ego frame, m, rad) in
+    ``img`` (H, W) bool: the pixels whose centre lies inside each box, and the pixel holding its
+    centre."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+    if not len(boxes):
+        return
+    corners = box_corners(boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4])  # (N, 4, 2)
+    fill_polygons(img, corners, np.ones(corners.shape[:2], dtype=bool), spec)
+    draw_points(img, boxes[:, :2], spec)
+
+
+def _history_index(t: float) -> int:
+    return int(np.argmin(np.abs(HISTORY_T - t)))
+
+
+def route_stretch(ctx: DrivingContext, spec: RasterSpec) -> list[np.ndarray]:
+    """Points (K_i, 2) every ``res / 2`` along each route line of ``ctx`` from
+    ``route_behind_m`` behind to ``route_ahead_m`` ahead of the ego's projection on it (arc
+    length; ego frame, metres), never beyond the line's ends."""
+    out = []
+    step = spec.resolution_m / 2
+    offsets = np.arange(-spec.route_behind_m, spec.route_ahead_m + 1e-9, step)
+    for line in ctx.routes:  # a handful of lines
+        s = line.origin_frenet[0] + offsets
+        s = s[(s >= 0.0) & (s <= line.length)]
+        x, y, _, _ = line.interpolate(s)
+        out.append(np.stack((x, y), axis=-1))
+    return out
+
+
+def rasterize(ctx: DrivingContext, spec: RasterSpec) -> np.ndarray:
+    """The bird's-eye raster of one context: (C, H, W) bool, channels ``spec.channels``, pixel
+    ``(r, c)`` centred at ego-frame ``(ahead_m - (r + 0.5) res, side_m - (c + 0.5) res)``."""
+    names = spec.channels
+    img = np.zeros(spec.shape, dtype=bool)
+    ch = {n: img[i] for i, n in enumerate(names)}
+    length, width = (float(v) for v in ctx.ego_size)
+    draw_boxes(ch["ego"], np.array([[0.0, 0.0, 0.0, length, width]]), spec)
+    past = [_history_index(t) for t in spec.history_s if t < 0]
+    eb = ctx.ego_states[past][ctx.ego_mask[past]]  # (n, 5) [x, y, yaw, vx, vy]
+    draw_boxes(
+        ch["ego_past"], np.column_stack((eb[:, :3], np.tile([length, width], (len(eb), 1)))), spec
+    )
+    sizes = np.asarray(ctx.agent_sizes, dtype=np.float64).reshape(-1, 2)
+    for t in spec.history_s:  # a handful of time slices
+        k = _history_index(t)
+        valid = ctx.agent_mask[:, k]
+        boxes = np.column_stack((ctx.agent_states[valid, k, :3], sizes[valid]))
+        draw_boxes(ch[f"agents_{t:.1f}"], boxes, spec)
+        if t == 0.0:
+            vru = np.isin(ctx.agent_types[valid], VRU_TYPES)
+            draw_boxes(ch["vru"], boxes[vru], spec)
+    draw_lines(ch["lanes"], ctx.lanes, spec, reach_m=spec.lane_reach_m)
+    stretch = route_stretch(ctx, spec)
+    draw_points(ch["route_main"], densify(stretch[:1], spec.resolution_m / 2), spec)
+    draw_points(ch["route_other"], densify(stretch[1:], spec.resolution_m / 2), spec)
+    for name, polys in (("crosswalks", ctx.crosswalks), ("obstacles", ctx.obstacles)):
+        if polys:
+            verts, vmask = pad_polygons(polys)
+            fill_polygons(ch[name], verts, vmask, spec)
+            draw_lines(ch[name], [np.concatenate((p, p[:1])) for p in polys], spec)
+    for code, name in LIGHT_CHANNELS.items():
+        lines = ctx.stop_lines[ctx.light_states == code]
+        draw_lines(ch[name], list(lines), spec)
+    return img
+
+
+def pack(rasters: np.ndarray) -> np.ndarray:
+    """(..., C, H, W) bool -> (..., C, H, W / 8) uint8 (8 pixels a byte along W)."""
+    return np.packbits(rasters, axis=-1)
+
+
+def unpack(packed: np.ndarray, width: int) -> np.ndarray:
+    """Inverse of :func:`pack`: (..., C, H, W / 8) uint8 -> (..., C, H, W) uint8 of 0 / 1."""
+    return np.unpackbits(packed, axis=-1, count=width)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rasters of a cost-data split, cached
+# ---------------------------------------------------------------------------------------------
+def _source(cost_root: Path, split: str) -> tuple[Path, str]:
+    """The dataset directory and split the cost data's windows come from (its manifest)."""
+    manifest = json.loads((cost_root / "manifest.json").read_text())
+    return Path(manifest["config"]["data_root"]), split
+
+
+def contexts_of(data_root: Path, split: str, index: np.ndarray) -> list[DrivingContext]:
+    """The :class:`DrivingContext` of each global window ``index`` (W,) of a dataset split,
+    rebuilt from its stored request (the service's context), in the order of ``index``.
+
+    Requests are read in storage order (shard, then window number) so each compressed block
+    of requests is decompressed once, not once per window.
+    """
+    from riskmap.dataset import DatasetReader
+
+    reader = DatasetReader(data_root)
+    index = np.asarray(index, dtype=np.int64)
+    starts = reader.shard_starts(split)
+    shard = np.searchsorted(starts, index, side="right") - 1
+    window = np.zeros(len(index), np.int64)
+    for s in np.unique(shard):  # a few shards
+        rows = index[shard == s] - starts[s]
+        window[shard == s] = np.asarray(reader.shard_arrays(split, int(s))["window"])[rows]
+    order = np.lexsort((window, shard))
+    out: list[DrivingContext | None] = [None] * len(index)
+    for i in order:
+        out[i] = DrivingContext.from_request(reader.request(split, int(index[i])).request)
+    return out  # type: ignore[return-value]
+
+
+def rasterize_windows(
+    data_root: Path, split: str, index: np.ndarray, spec: RasterSpec, progress: bool = False
+) -> np.ndarray:
+    """Packed rasters (W, C, H, W_px / 8) uint8 of global windows ``index`` of a dataset
+    split (:func:`rasterize` of :func:`contexts_of`)."""
+    from tqdm import tqdm
+
+    ctxs = contexts_of(data_root, split, index)
+    out = np.zeros((len(index), *spec.shape[:2], spec.width // 8), np.uint8)
+    for i, ctx in enumerate(tqdm(ctxs, desc=f"rasters {split}", disable=not progress)):
+        out[i] = pack(rasterize(ctx, spec))
+    return out
+
+
+def _cache_path(cache_dir: Path, cost_root: Path, split: str, spec: RasterSpec) -> Path:
+    tag = re.sub(r"[^A-Za-z0-9]+", "_", str(cost_root).strip("/")) or "data"
+    key = hashlib.sha256(json.dumps(spec.to_dict(), sort_keys=True).encode()).hexdigest()[:10]
+    return cache_dir / f"{tag}-{split}-{key}.npz"
+
+
+def split_rasters(
+    cost_root: str | Path,
+    split: str,
+    index: np.ndarray,
+    spec: RasterSpec,
+    cache_dir: str | Path | None,
+    progress: bool = False,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Packed rasters of a cost-data split's windows (``index``, the split's ``index`` array),
+    read from ``cache_dir`` when a file there holds these windows (or more) under the same
+    spec, otherwise drawn (and written there, replacing it). Returns the rasters and
+    ``{"path", "cached", "seconds", "per_window_ms", "windows"}``."""
+    cost_root = Path(cost_root)
+    index = np.asarray(index, dtype=np.int64)
+    path = _cache_path(Path(cache_dir), cost_root, split, spec) if cache_dir else None
+    if path is not None and path.exists():
+        with np.load(path) as z:
+            cached = np.asarray(z["index"])
+            pos = np.searchsorted(cached, index) if len(cached) else np.zeros(0, np.int64)
+            hit = (
+                str(z["spec"]) == json.dumps(spec.to_dict())
+                and np.all(np.diff(cached) > 0)
+                and np.all(pos < len(cached))
+                and np.array_equal(cached[np.minimum(pos, len(cached) - 1)], index)
+            )
+            if hit:  # the same windows, or a subset of them
+                info = json.loads(str(z["info"]))
+                return np.array(z["rasters"][pos]), {**info, "path": str(path), "cached": True}
+    data_root, src_split = _source(cost_root, split)
+    t0 = time.perf_counter()
+    rasters = rasterize_windows(data_root, src_split, index, spec, progress)
+    seconds = time.perf_counter() - t0
+    info = {"seconds": round(seconds, 1), "windows": len(index),
+            "per_window_ms": round(1e3 * seconds / max(1, len(index)), 2)}  # fmt: skip
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, rasters=rasters, index=index, spec=json.dumps(spec.to_dict()),
+                 channels=np.array(spec.channels), info=json.dumps(info))  # fmt: skip
+    return rasters, {**info, "path": str(path) if path else None, "cached": False}
+
+
+# ---------------------------------------------------------------------------------------------
+# The model
+# ---------------------------------------------------------------------------------------------
+DEFAULT_STATE: tuple[str, ...] = ("speed", "speed_limit", "accel")
+
+
+@dataclass(frozen=True)
+class ChauffeurNetConfig:
+    """Architecture of :class:`ChauffeurNet` (module docstring)."""
+
+    in_channels: int = len(CHANNELS)
+    height: int = 128
+    width: int = 96
+    state_features: tuple[str, ...] = DEFAULT_STATE
+    conv: tuple[int, ...] = (32, 64, 96, 128)  # channels of the stride-2 stages
+    hidden: int = 256
+    modes: int = 6
+    degree: int = 5
+    coef_scale_m: float = 5.0
+    dropout: float = 0.1
+
+    def __post_init__(self) -> None:
+        unknown = [f for f in self.state_features if f not in HEAD_STATE_SCALE]
+        if unknown or "speed" not in self.state_features:
+            raise ValueError(
+                f"state_features must name {list(HEAD_STATE_FEATURES)} (speed among them), "
+                f"got {list(self.state_features)}"
+            )
+        if self.degree < 2 or self.modes < 1 or not self.conv:
+            raise ValueError("degree >= 2, modes >= 1 and at least one conv stage")
+
+
+class ChauffeurNet(nn.Module):
+    """Raster CNN + MLP, K-mode polynomial trajectory head (module docstring)."""
+
+    def __init__(self, cfg: ChauffeurNetConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        nb = cfg.degree - 1
+        layers: list[nn.Module] = []
+        c_in, h, w = cfg.in_channels, cfg.height, cfg.width
+        for i, c_out in enumerate(cfg.conv):
+            k = 5 if i == 0 else 3
+            layers += [nn.Conv2d(c_in, c_out, k, stride=2, padding=k // 2, bias=False),
+                       nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]  # fmt: skip
+            c_in, h, w = c_out, (h + 1) // 2, (w + 1) // 2
+        self.cnn = nn.Sequential(*layers)
+        self.flat = c_in * h * w
+        self.register_buffer(
+            "state_scale", torch.tensor([HEAD_STATE_SCALE[f] for f in cfg.state_features])
+        )
+        self.register_buffer("basis", time_basis(cfg.degree))
+        self.register_buffer("t", torch.arange(1, HORIZON + 1, dtype=torch.float32) * DT)
+        self.i_speed = cfg.state_features.index("speed")
+        self.i_accel = cfg.state_features.index("accel") if "accel" in cfg.state_features else -1
+        self.trunk = nn.Sequential(
+            nn.Linear(self.flat + len(cfg.state_features), cfg.hidden), nn.ReLU(),
+            nn.Dropout(cfg.dropout), nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(),
+            nn.Dropout(cfg.dropout),
+        )  # fmt: skip
+        self.coef = nn.Linear(cfg.hidden, cfg.modes * 2 * nb)
+        self.score = nn.Linear(cfg.hidden, cfg.modes)
+        nn.init.normal_(self.coef.weight, std=0.01)
+        nn.init.zeros_(self.coef.bias)
+
+    def forward(self, raster: Tensor, state: Tensor) -> dict[str, Tensor]:
+        """Plans of a batch.
+
+        Args:
+            raster: (B, C, H, W) float, 0 / 1 (:func:`rasterize` channels).
+            state: (B, F) ``cfg.state_features`` unscaled (m/s, m/s^2).
+
+        Returns:
+            ``xy`` (B, K, 30, 2) metres, ego frame, at t = 0.1 ... 3.0 s; ``logits`` (B, K);
+            ``coef`` (B, K, 2, degree - 1) metres.
+        """
+        cfg = self.cfg
+        B = raster.shape[0]
+        feat = self.cnn(raster).flatten(1)
+        h = self.trunk(torch.cat((feat, state / self.state_scale), dim=-1))
+        coef = self.coef(h).reshape(B, cfg.modes, 2, -1) * cfg.coef_scale_m
+        offset = torch.einsum("tj,bkcj->bktc", self.basis, coef)
+        v0 = state[:, self.i_speed]
+        a0 = state[:, self.i_accel] if self.i_accel >= 0 else torch.zeros_like(v0)
+        x_prior = v0[:, None] * self.t + 0.5 * a0[:, None] * self.t**2
+        prior = torch.stack((x_prior, torch.zeros_like(x_prior)), dim=-1)[:, None]
+        return {"xy": prior + offset, "logits": self.score(h), "coef": coef}
+
+
+def state_of(arrays: dict[str, np.ndarray], cfg: ChauffeurNetConfig) -> Tensor:
+    """(W, F) float32 ``cfg.state_features`` from a cost-data split's ``state`` (its columns
+    :data:`HEAD_STATE_FEATURES`)."""
+    if arrays["state"].shape[1] != len(HEAD_STATE_FEATURES):
+        raise ValueError(
+            f"state must hold {list(HEAD_STATE_FEATURES)} (data of riskmap-train cost-data after "
+            f"issue 18), got {arrays['state'].shape[1]} columns"
+        )
+    idx = [HEAD_STATE_FEATURES.index(f) for f in cfg.state_features]
+    return torch.from_numpy(np.ascontiguousarray(arrays["state"][:, idx], np.float32))
+
+
+def batch_rasters(packed: np.ndarray, rows: np.ndarray | Tensor, width: int) -> Tensor:
+    """(b, C, H, W) float32 0 / 1 of rows ``rows`` of packed rasters (W_all, C, H, W / 8)."""
+    rows = np.asarray(rows)
+    return torch.from_numpy(unpack(packed[rows], width)).float()
+
+
+@torch.no_grad()
+def plan(
+    model: ChauffeurNet, packed: np.ndarray, state: Tensor, batch: int = 256
+) -> dict[str, np.ndarray]:
+    """The top-scored mode of every window: ``xy`` (W, 30, 2) float64 metres (ego frame),
+    ``modes`` (W, K, 30, 2), ``probs`` (W, K)."""
+    model.eval()
+    xs, ps = [], []
+    for i in range(0, len(packed), batch):
+        rows = np.arange(i, min(i + batch, len(packed)))
+        out = model(batch_rasters(packed, rows, model.cfg.width), state[rows])
+        xs.append(out["xy"])
+        ps.append(out["logits"].softmax(-1))
+    modes, probs = torch.cat(xs), torch.cat(ps)
+    xy = modes[torch.arange(len(modes)), probs.argmax(-1)]
+    return {"xy": xy.double().numpy(), "modes": modes.numpy(), "probs": probs.numpy()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ChauffeurNetTrainConfig:
+    """``riskmap-train chauffeurnet`` (JSON: ``model_export/configs/chauffeurnet.json``;
+    ``raster`` and ``model`` sub-objects)."""
+
+    data_root: str = "data/cost"
+    out_dir: str = "runs/chauffeurnet"
+    raster_cache: str = "runs/chauffeurnet/rasters"
+    epochs: int = 8
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_epochs: int = 1
+    score_weight: float = 0.5
+    seed: int = 0
+    threads: int = 2
+    max_train_windows: int | None = None  # a seeded subset (smoke runs)
+    max_val_windows: int | None = None
+    figure: str | None = None  # a copy of curves.png (docs/img/chauffeurnet_curves.png)
+    progress: bool = True
+    raster: RasterSpec = field(default_factory=RasterSpec)
+    model: ChauffeurNetConfig = field(default_factory=ChauffeurNetConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["raster"] = self.raster.to_dict()
+        d["model"]["state_features"] = list(self.model.state_features)
+        d["model"]["conv"] = list(self.model.conv)
+        return d
+
+
+def chauffeurnet_config_from_dict(data: dict[str, Any]) -> ChauffeurNetTrainConfig:
+    """A :class:`ChauffeurNetTrainConfig` from JSON; unknown keys raise ``ValueError``. The
+    model's input shape follows the raster spec."""
+    data = dict(data)
+    r = dict(data.pop("raster", {}))
+    m = dict(data.pop("model", {}))
+    for cls, d in ((ChauffeurNetTrainConfig, data), (RasterSpec, r), (ChauffeurNetConfig, m)):
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown {cls.__name__} keys {sorted(unknown)}")
+    if "history_s" in r:
+        r["history_s"] = tuple(r["history_s"])
+    for k in ("state_features", "conv"):
+        if k in m:
+            m[k] = tuple(m[k])
+    spec = RasterSpec(**r)
+    c, h, w = spec.shape
+    model = ChauffeurNetConfig(**{**m, "in_channels": c, "height": h, "width": w})
+    return ChauffeurNetTrainConfig(**data, raster=spec, model=model)
+
+
+def _subset(arrays: dict[str, np.ndarray], n: int | None, seed: int) -> dict[str, np.ndarray]:
+    total = len(arrays["index"])
+    if n is None or n >= total:
+        return arrays
+    rows = np.sort(np.random.default_rng(seed).choice(total, n, replace=False))
+    return {k: v[rows] for k, v in arrays.items()}
+
+
+def evaluate(
+    model: ChauffeurNet, packed: np.ndarray, state: Tensor, demo: Tensor, score_weight: float,
+    batch: int = 256,
+) -> dict[str, float]:  # fmt: skip
+    """Mean ``loss``, ``reg``, ``ce``, ``ade`` (top-scored mode), ``min_ade`` and ``jerk``
+    (m/s^3, :func:`riskmap.metrics.jerk_from_positions` of the top mode) on a split."""
+    from riskmap.metrics import jerk_from_positions
+
+    model.eval()
+    n = len(demo)
+    sums = dict.fromkeys(("loss", "reg", "ce", "ade", "min_ade", "jerk"), 0.0)
+    with torch.no_grad():
+        for i in range(0, n, batch):
+            rows = np.arange(i, min(i + batch, n))
+            out = model(batch_rasters(packed, rows, model.cfg.width), state[rows])
+            ls = wta_losses(out, demo[rows], score_weight)
+            for k in ("loss", "reg", "ce"):
+                sums[k] += float(ls[k]) * len(rows)
+            sums["ade"] += float(ls["ade_top"].sum())
+            sums["min_ade"] += float(ls["ade_min"].sum())
+            top = out["xy"][torch.arange(len(rows)), out["logits"].argmax(-1)].double().numpy()
+            sums["jerk"] += float(jerk_from_positions(top).mean(-1).sum())
+    return {k: v / n for k, v in sums.items()}
+
+
+def fit(
+    cfg: ChauffeurNetTrainConfig,
+    train: tuple[np.ndarray, dict[str, np.ndarray]],
+    val: tuple[np.ndarray, dict[str, np.ndarray]],
+    out_dir: Path | None = None,
+) -> tuple[ChauffeurNet, list[dict[str, Any]]]:
+    """Train on ``(packed rasters (W, C, H, W/8), cost-data arrays with state and demo_xy)``
+    pairs; returns the model of the least validation ADE (top-scored mode) and one row per epoch
+    (row ``epoch = 0``: the untrained model). With ``out_dir``, saves ``chauffeurnet.pt`` at each
+    new best."""
+    from tqdm import tqdm
+
+    torch.manual_seed(cfg.seed)
+    model = ChauffeurNet(cfg.model)
+    (pt, at), (pv, av) = train, val
+    st, sv = state_of(at, cfg.model), state_of(av, cfg.model)
+    dt_, dv = (torch.from_numpy(np.ascontiguousarray(a["demo_xy"], np.float32)) for a in (at, av))
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    n = len(dt_)
+    steps_per_epoch = math.ceil(n / cfg.batch_size)
+    total, warm = cfg.epochs * steps_per_epoch, cfg.warmup_epochs * steps_per_epoch
+
+    def lr_at(step: int) -> float:
+        if step < warm:
+            return cfg.lr * (step + 1) / warm
+        return cfg.lr * 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, total - warm)))
+
+    gen = torch.Generator().manual_seed(cfg.seed)
+    t0 = time.perf_counter()
+    rows: list[dict[str, Any]] = []
+
+    def record(epoch: int, train_loss: float, train_reg: float) -> None:
+        v = evaluate(model, pv, sv, dv, cfg.score_weight)
+        rows.append({"epoch": epoch, "time_s": round(time.perf_counter() - t0, 2),
+                     "train_loss": train_loss, "train_reg": train_reg,
+                     "val_loss": v["loss"], "val_reg": v["reg"], "val_ce": v["ce"],
+                     "val_ade": v["ade"], "val_min_ade": v["min_ade"],
+                     "val_jerk": v["jerk"]})  # fmt: skip
+
+    head = np.arange(min(n, 1024))  # the untrained model's train loss on a slice
+    init = evaluate(model, pt[head], st[head], dt_[head], cfg.score_weight)
+    record(0, init["loss"], init["reg"])
+    best, best_state = rows[0]["val_ade"], {k: v.clone() for k, v in model.state_dict().items()}
+    step = 0
+    bar = tqdm(total=total, desc="chauffeurnet", disable=not cfg.progress)
+    for epoch in range(1, cfg.epochs + 1):
+        model.train()
+        perm = torch.randperm(n, generator=gen).numpy()
+        s_loss = s_reg = 0.0
+        for i in range(0, n, cfg.batch_size):
+            idx = np.sort(perm[i : i + cfg.batch_size])
+            out = model(batch_rasters(pt, idx, cfg.model.width), st[idx])
+            ls = wta_losses(out, dt_[idx], cfg.score_weight)
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step)
+            opt.zero_grad(set_to_none=True)
+            ls["loss"].backward()
+            nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            opt.step()
+            step += 1
+            s_loss += float(ls["loss"].detach()) * len(idx)
+            s_reg += float(ls["reg"].detach()) * len(idx)
+            bar.update(1)
+            bar.set_postfix(epoch=epoch, loss=f"{s_loss / min(n, i + len(idx)):.3f}")
+        record(epoch, s_loss / n, s_reg / n)
+        r = rows[-1]
+        if cfg.progress:
+            bar.write(f"epoch {epoch}: train loss {r['train_loss']:.3f}, val loss "
+                      f"{r['val_loss']:.3f}, val ADE {r['val_ade']:.3f} (minADE "
+                      f"{r['val_min_ade']:.3f}), {r['time_s']:.0f} s")  # fmt: skip
+        if r["val_ade"] < best:
+            best = r["val_ade"]
+            best_state = {k: v.clone() for k, v in model.state_dict().items()}
+            if out_dir is not None:
+                save_checkpoint(model, out_dir / "chauffeurnet.pt", cfg, epoch, best)
+    bar.close()
+    model.load_state_dict(best_state)
+    return model.eval(), rows
+
+
+def save_checkpoint(
+    model: ChauffeurNet, path: Path, cfg: ChauffeurNetTrainConfig, epoch: int, val_ade: float
+) -> None:
+    cm = dataclasses.asdict(model.cfg)
+    cm["state_features"], cm["conv"] = list(model.cfg.state_features), list(model.cfg.conv)
+    torch.save({"kind": "chauffeurnet", "model": model.state_dict(), "model_config": cm,
+                "raster": cfg.raster.to_dict(), "config": cfg.to_dict(), "epoch": epoch,
+                "val_ade": val_ade}, path)  # fmt: skip
+
+
+def load_chauffeurnet(path: str | Path) -> tuple[ChauffeurNet, RasterSpec, dict[str, Any]]:
+    """The eval-mode model of a ``chauffeurnet.pt``, its raster spec and its training config."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if ckpt.get("kind") != "chauffeurnet":
+        raise ValueError(f"{path} is not a ChauffeurNet checkpoint (kind {ckpt.get('kind')!r})")
+    cm = dict(ckpt["model_config"])
+    cm["state_features"], cm["conv"] = tuple(cm["state_features"]), tuple(cm["conv"])
+    model = ChauffeurNet(ChauffeurNetConfig(**cm))
+    model.load_state_dict(ckpt["model"])
+    r = dict(ckpt["raster"])
+    r["history_s"] = tuple(r["history_s"])
+    return model.eval(), RasterSpec(**r), ckpt["config"]
+
+
+def plan_split(
+    path: str | Path,
+    cost_root: str | Path,
+    split: str,
+    data: dict[str, np.ndarray],
+    cache_dir: str | Path | None = "",
+) -> dict[str, np.ndarray]:
+    """:func:`plan` of a checkpoint on a loaded cost-data split ``data`` (its ``index`` and
+    ``state``); the rasters come from ``cache_dir`` (``""``: the checkpoint's ``raster_cache``;
+    None: drawn, not cached)."""
+    model, spec, tcfg = load_chauffeurnet(path)
+    cache = tcfg.get("raster_cache") if cache_dir == "" else cache_dir
+    packed, _ = split_rasters(cost_root, split, data["index"], spec, cache)
+    return plan(model, packed, state_of(data, model.cfg))
+
+
+def train_chauffeurnet(cfg: ChauffeurNetTrainConfig) -> dict[str, Any]:
+    """``riskmap-train chauffeurnet``: rasters of train / val (cached), :func:`fit`, the run
+    files (``chauffeurnet.pt``, ``metrics.csv`` / ``.json``, ``summary.json``, ``curves.png``);
+    returns the summary."""
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    keys = ("index", "state", "demo_xy")
+    splits, raster_info = {}, {}
+    for split, limit in (("train", cfg.max_train_windows), ("val", cfg.max_val_windows)):
+        arrays = _subset(load_arrays(cfg.data_root, split, keys), limit, cfg.seed)
+        packed, info = split_rasters(cfg.data_root, split, arrays["index"], cfg.raster,
+                                     cfg.raster_cache, cfg.progress)  # fmt: skip
+        splits[split], raster_info[split] = (packed, arrays), info
+    prep_s = time.perf_counter() - t0
+    model, rows = fit(cfg, splits["train"], splits["val"], out)
+    if not (out / "chauffeurnet.pt").exists():
+        save_checkpoint(model, out / "chauffeurnet.pt", cfg, 0, rows[0]["val_ade"])
+    with (out / "metrics.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (out / "metrics.json").write_text(json.dumps(rows, indent=1) + "\n")
+    plot_curves(rows, out / "curves.png", title="ChauffeurNet (raster)")
+    if cfg.figure:
+        plot_curves(rows, Path(cfg.figure), title="ChauffeurNet (raster)")
+    best = min(rows, key=lambda r: r["val_ade"])
+    summary = {
+        "best_val_ade": best["val_ade"],
+        "best_val_min_ade": best["val_min_ade"],
+        "best_epoch": best["epoch"],
+        "best_val_jerk": best["val_jerk"],
+        "untrained_val_ade": rows[0]["val_ade"],
+        "epochs": cfg.epochs,
+        "train_windows": len(splits["train"][1]["index"]),
+        "val_windows": len(splits["val"][1]["index"]),
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "rasters": raster_info,
+        "prepare_s": round(prep_s, 1),
+        "train_s": round(time.perf_counter() - t0 - prep_s, 1),
+        "wall_time_s": round(time.perf_counter() - t0, 1),
+        "threads": torch.get_num_threads(),
+        "config": cfg.to_dict(),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
