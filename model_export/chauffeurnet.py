@@ -52,6 +52,11 @@ Training: ``riskmap-train chauffeurnet --config model_export/configs/chauffeurne
 rasters of each split are drawn once from the windows' stored requests
 (:meth:`riskmap.context.DrivingContext.from_request`, the service's context) and cached, packed
 8 pixels a byte, in ``raster_cache`` (:func:`split_rasters`); epochs unpack a batch at a time.
+Loss as BC-Vec's (:func:`model_export.bc_vec.wta_losses`: the ADE of the mode nearest the
+demonstration + ``score_weight`` x the scores' cross-entropy towards it); AdamW, warm-up then
+cosine, ``chauffeurnet.pt`` at the least validation ADE of the top-scored mode. Unlike BC-Vec
+it has no perturbed-history augmentation (that would mean drawing the rasters again from a
+perturbed ego history).
 """
 
 from __future__ import annotations
@@ -576,9 +581,9 @@ class ChauffeurNetTrainConfig:
     data_root: str = "data/cost"
     out_dir: str = "runs/chauffeurnet"
     raster_cache: str = "runs/chauffeurnet/rasters"
-    epochs: int = 8
+    epochs: int = 20
     batch_size: int = 64
-    lr: float = 1e-3
+    lr: float = 2e-3
     weight_decay: float = 1e-4
     warmup_epochs: int = 1
     score_weight: float = 0.5
