@@ -97,7 +97,10 @@ def hermite_paths(
         if best is None:
             best, best_peak = list(path), peak
             continue
-        better = peak < best_peak
+        # ties within 1e-9 1/m keep the earlier scale: on a straight path every scale's peak
+        # is rounding noise, and the noise picked the scale (whose arc-length sampling moves
+        # the points by ~1 mm), so a plan moved with the map frame moved by 1 mm
+        better = peak < best_peak - 1e-9
         for k in range(4):
             best[k] = np.where(better.reshape(-1, *([1] * (path[k].ndim - 1))), path[k], best[k])
         best_peak = np.minimum(best_peak, peak)
