@@ -1,12 +1,12 @@
 """onnxruntime session options of the service's predictor, timed side by side on AV2 frames.
 
-The service's inference stage (``service.adapters``) is the feature build plus one run of the
-predictor graph and one of the risk heads. This script builds the predictor's feeds from every
-AV2 frame with history (``../shared/data``; random frames of the same sizes where absent), then
-times ``session.run`` for several session-option variants, one call of each in turn per round
-(rotating which goes first, so that the machine's load weighs on all alike): the service's options
-(``service.runtime.predictor_session_options``), the options before #19 (threads and the
-sequential mode only), the basic / extended graph optimisation levels, the memory arena or
+The service's inference stage (``service.inference.adapters``) is the feature build plus one run
+of the predictor graph and one of the risk heads. This script builds the predictor's feeds from
+every AV2 frame with history (``../shared/data``; random frames of the same sizes where absent),
+then times ``session.run`` for several session-option variants, one call of each in turn per
+round (rotating which goes first, so that the machine's load weighs on all alike): the service's
+options (``service.inference.predictor_session_options``), the options before #19 (threads and
+the sequential mode only), the basic / extended graph optimisation levels, the memory arena or
 memory patterns off, and 2 intra-op threads with and without spinning. Outputs are checked
 against the first variant's (max |diff|).
 
@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 from riskmap.context import DrivingContext  # noqa: E402
 from riskmap.features import FeatureSpec  # noqa: E402
 from riskmap.model_io import predictor_feeds  # noqa: E402
-from service.runtime import predictor_session_options  # noqa: E402
+from service.inference import predictor_session_options  # noqa: E402
 
 AV2_DIR = ROOT.parent / "shared" / "data" / "av2" / "motion_forecasting"
 OUTPUTS = ["mu", "sigma", "rho", "probs", "context"]

@@ -65,10 +65,11 @@ def service_env(
 
 def service_command(port: int, *, cli: bool = False, workers: int | None = None) -> list[str]:
     """``python -m service`` (settings from the environment), or where ``cli`` ``python -m
-    riskmap.cli serve --host 127.0.0.1 --port PORT`` (and ``--workers N`` where given)."""
+    service.cli serve --host 127.0.0.1 --port PORT`` (the ``riskmap serve`` console script; and
+    ``--workers N`` where given)."""
     if not cli:
         return [sys.executable, "-m", "service"]
-    cmd = [sys.executable, "-m", "riskmap.cli", "serve", "--host", LOOPBACK, "--port", str(port)]
+    cmd = [sys.executable, "-m", "service.cli", "serve", "--host", LOOPBACK, "--port", str(port)]
     if workers is not None:
         cmd += ["--workers", str(workers)]
     return cmd

@@ -14,7 +14,7 @@
    torch parameters (``riskmap.cost.evaluate_cost`` on the stored measurements);
 4. adds ``risk_heads.onnx`` and ``risk_heads.pt`` to the manifest's files (with sha256) and a
    ``risk_heads`` section (entry, form, interface, parity, training, evaluation), so that the
-   service plans with the learned cost (``service.adapters``).
+   service plans with the learned cost (``service.inference.adapters``).
 """
 
 from __future__ import annotations

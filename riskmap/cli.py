@@ -1,5 +1,7 @@
-"""The ``riskmap`` command line: ``riskmap plan FILE`` (and ``riskmap serve`` once installed).
+"""The core's command line: ``riskmap plan FILE`` (``python -m riskmap.cli plan FILE``).
 
+The ``riskmap`` console script is :mod:`service.cli`, above both the core and the service: it
+adds ``riskmap serve`` and takes ``plan`` from here (the core never imports the service).
 ``riskmap plan FILE`` reads a plan-v1 request in JSON (``-`` for standard input) and prints the
 plan-v1 response JSON, the same document the service answers. A bad request prints the error
 document (``detail`` and the location of every bad field) on standard error and exits 2.
@@ -46,27 +48,18 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_serve(args: argparse.Namespace) -> int:
-    try:
-        from service.main import serve
-    except ImportError as exc:  # the serve extra is not installed
-        print(f"riskmap serve needs the 'serve' extra: {exc}", file=sys.stderr)
-        return 2
-    return serve(host=args.host, port=args.port, workers=args.workers)  # None: RISKMAP_* or default
+def add_plan_command(sub: Any) -> None:
+    """Add ``plan`` to an argparse subparsers object (here and in :mod:`service.cli`)."""
+    p = sub.add_parser("plan", help="plan one plan-v1 request (JSON file or - for stdin)")
+    p.add_argument("file")
+    p.add_argument("--pretty", action="store_true", help="indent the JSON")
+    p.set_defaults(func=_cmd_plan)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="riskmap", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("plan", help="plan one plan-v1 request (JSON file or - for stdin)")
-    p.add_argument("file")
-    p.add_argument("--pretty", action="store_true", help="indent the JSON")
-    p.set_defaults(func=_cmd_plan)
-    s = sub.add_parser("serve", help="run the planning service (uvicorn)")
-    s.add_argument("--host", default=None, help="default $RISKMAP_HOST or 127.0.0.1")
-    s.add_argument("--port", type=int, default=None, help="default $RISKMAP_PORT or 8000")
-    s.add_argument("--workers", type=int, default=None, help="default $RISKMAP_WORKERS or 1")
-    s.set_defaults(func=_cmd_serve)
+    add_plan_command(sub)
     args = parser.parse_args(argv)
     return int(args.func(args))
 

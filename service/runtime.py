@@ -1,14 +1,8 @@
-"""The planning runtime of one worker: the model, the sample-rate estimate and the plan pipeline.
+"""The planning runtime of one worker: it holds the loaded model (:mod:`service.inference`
+loads it), the sample-rate estimate and the plan pipeline.
 
-The model is loaded once at start-up (:func:`load_model`) and warmed up with a few real plans of
-a synthetic scene before ``/readyz`` says ready. The service fails closed: the learned model of
-``settings.model_dir`` unless the hand-set cost with the constant-velocity predictor
-(:class:`HandsetModel`) is asked for by name (``RISKMAP_MODEL=handset``); a missing or unreadable
-folder or manifest refuses to start. A learned model is an ONNX folder:
-``settings.model_dir/manifest.json`` lists its files with their sha256 (verified at start-up; a
-mismatch refuses to start) and names a ``format`` whose adapter (:func:`register_adapter`) turns
-a :class:`~riskmap.context.DrivingContext` into the sessions' inputs and their outputs into a
-prediction and cost parameters.
+The model is loaded once at start-up (:func:`service.inference.load_model`, fail closed) and
+warmed up with a few real plans of a synthetic scene before ``/readyz`` says ready.
 
 ``deadline_ms`` (or the ``budget_ms`` setting) is honoured by lowering the sample density: a
 per-process running estimate (EWMAs per agent-count class) of planning milliseconds per sample
@@ -19,346 +13,30 @@ of the budget.
 from __future__ import annotations
 
 import bisect
-import hashlib
-import json
 import math
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Protocol
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from riskmap import _kernels
 from riskmap.allocator import tune_malloc
 from riskmap.context import DrivingContext
-from riskmap.contract import RISK_COMPONENTS
-from riskmap.cost import CHANNELS, CostParams, default_params
 from riskmap.errors import MalformedBodyError, RequestError
-from riskmap.planner import HANDSET_MODEL, build_response, plan, plan_trajectory, stage_ms
-from riskmap.prediction import Prediction, constant_velocity
+from riskmap.planner import build_response, plan, plan_trajectory, stage_ms
 from riskmap.synthetic import LANE_WIDTH, straight_road
 from riskmap.wire import decode_request
 from service import codecs
 from service.errors import ServiceError, logger
+from service.inference import (
+    Inference,
+    ModelLoadError,
+    PlanningModel,
+    load_model,
+)
 from service.settings import Settings
-
-MANIFEST_NAME = "manifest.json"
-
-
-class ModelLoadError(RuntimeError):
-    """The model folder cannot be served (bad manifest, missing file, sha256 mismatch)."""
-
-
-@dataclass
-class Inference:
-    """What a model gives the planner for one context: agents' futures and the cost."""
-
-    prediction: Prediction
-    params: CostParams | None = None
-
-
-class PlanningModel(Protocol):
-    """A model the runtime can plan with (hand-set or learned)."""
-
-    kind: str
-
-    @property
-    def ref(self) -> dict[str, str]:
-        """``{"name", "version", "sha256"}`` as in every response's ``model``."""
-        ...
-
-    def infer(self, ctx: DrivingContext) -> Inference: ...
-
-    def describe(self) -> dict[str, Any]: ...
-
-    def close(self) -> None: ...
-
-
-def describe_params(params: CostParams) -> dict[str, Any]:
-    """The cost parameters as a plain document (per-step arrays as lists)."""
-
-    def value(row: np.ndarray) -> float | list[float]:
-        return float(row[0]) if row.size == 1 else row.tolist()
-
-    beta = np.asarray(params.beta, dtype=float).reshape(len(CHANNELS), -1)
-    lam = np.asarray(params.lam, dtype=float).reshape(len(CHANNELS), -1)
-    w_acc, w_yaw = np.asarray(params.w_smooth, dtype=float).tolist()
-    return {
-        "form": params.form,
-        "channels": {
-            name: {"beta": value(beta[i]), "lambda": value(lam[i])}
-            for i, name in enumerate(CHANNELS)
-        },
-        "w_col": value(np.asarray(params.w_col, dtype=float).reshape(-1)),
-        "w_smooth": {"acceleration": w_acc, "yaw_rate": w_yaw},
-        "w_d": float(params.w_d),
-        "v_target": (
-            "the route line's speed limit, lowered before and in curves (planner.target_speeds)"
-            if params.v_target is None
-            else np.asarray(params.v_target).tolist()
-        ),
-        "risk_components": list(RISK_COMPONENTS),
-    }
-
-
-class HandsetModel:
-    """The documented hand-set cost with the constant-velocity predictor (no learned model)."""
-
-    kind = "handset"
-
-    def __init__(self, model_dir: Path, reason: str) -> None:
-        self.model_dir = model_dir
-        self.reason = reason
-        self.params = default_params()
-
-    @property
-    def ref(self) -> dict[str, str]:
-        return dict(HANDSET_MODEL)
-
-    def infer(self, ctx: DrivingContext) -> Inference:
-        return Inference(constant_velocity(ctx), self.params)
-
-    def describe(self) -> dict[str, Any]:
-        return {
-            **self.ref,
-            "kind": self.kind,
-            "predictor": "constant-velocity",
-            "cost": describe_params(self.params),
-            "note": (
-                "no learned model is loaded: plans use the hand-set cost and the "
-                f"constant-velocity predictor ({self.reason})"
-            ),
-            "model_dir": None,
-            "manifest": None,
-        }
-
-    def close(self) -> None:
-        return None
-
-
-# ---------------------------------------------------------------------------------------------
-# Learned models: manifest, verification, ONNX sessions
-# ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class ManifestFile:
-    path: str
-    sha256: str
-
-
-@dataclass(frozen=True)
-class Manifest:
-    """``manifest.json`` of a model folder.
-
-    ``{"name", "version", "format", "entry": "model.onnx",
-    "files": [{"path": "model.onnx", "sha256": "<hex>"}, ...]}`` (``files`` may also be a
-    ``{path: sha256}`` object); any other keys are kept as metadata and shown by ``/v1/model``.
-    """
-
-    name: str
-    version: str
-    format: str
-    entry: str
-    files: tuple[ManifestFile, ...]
-    raw: dict[str, Any] = field(default_factory=dict)
-
-    @classmethod
-    def load(cls, path: Path) -> Manifest:
-        """Parse a manifest; raises :class:`ModelLoadError` naming what is wrong."""
-        try:
-            raw = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise ModelLoadError(f"{path}: cannot read the model manifest: {exc}") from None
-        if not isinstance(raw, dict):
-            raise ModelLoadError(f"{path}: the manifest must be a JSON object")
-        files_raw = raw.get("files")
-        if isinstance(files_raw, dict):
-            files_raw = [{"path": k, "sha256": v} for k, v in files_raw.items()]
-        if not isinstance(files_raw, list) or not files_raw:
-            raise ModelLoadError(f"{path}: 'files' must list the model's files with their sha256")
-        files = []
-        for i, item in enumerate(files_raw):
-            if not (isinstance(item, dict) and isinstance(item.get("path"), str)):
-                raise ModelLoadError(f"{path}: files[{i}] needs a 'path'")
-            digest = item.get("sha256")
-            if not (isinstance(digest, str) and len(digest) == 64):
-                raise ModelLoadError(f"{path}: files[{i}] ({item['path']}) needs a hex 'sha256'")
-            files.append(ManifestFile(item["path"], digest.lower()))
-        for key in ("name", "version", "format"):
-            if not isinstance(raw.get(key), str) or not raw[key]:
-                raise ModelLoadError(f"{path}: '{key}' must be a non-empty string")
-        entry = raw.get("entry", files[0].path)
-        if entry not in {f.path for f in files}:
-            raise ModelLoadError(f"{path}: entry {entry!r} is not among the listed files")
-        return cls(raw["name"], raw["version"], raw["format"], entry, tuple(files), raw)
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-def verify_files(model_dir: Path, manifest: Manifest) -> dict[str, Path]:
-    """Check that every listed file lies inside ``model_dir`` and has its sha256.
-
-    Raises:
-        ModelLoadError: a path escaping the folder, a missing file or a sha256 mismatch.
-    """
-    root = model_dir.resolve()
-    out: dict[str, Path] = {}
-    for f in manifest.files:
-        path = (root / f.path).resolve()
-        if not path.is_relative_to(root):
-            raise ModelLoadError(f"{model_dir}: manifest path {f.path!r} leaves the model folder")
-        if not path.is_file():
-            raise ModelLoadError(f"{model_dir}: manifest lists {f.path!r}, which does not exist")
-        actual = sha256_file(path)
-        if actual != f.sha256:
-            raise ModelLoadError(
-                f"{model_dir}: sha256 mismatch for {f.path!r}: the manifest says {f.sha256}, "
-                f"the file has {actual}; refusing to serve an unverified model"
-            )
-        out[f.path] = path
-    return out
-
-
-InferFn = Callable[[DrivingContext], Inference]
-AdapterFactory = Callable[[dict[str, Any], Manifest], InferFn]
-ADAPTERS: dict[str, AdapterFactory] = {}
-
-
-def register_adapter(format_name: str, factory: AdapterFactory) -> None:
-    """Teach the runtime a model format: ``factory(sessions, manifest) -> infer(ctx)``.
-
-    ``sessions`` maps each listed ``.onnx`` path to its ``onnxruntime.InferenceSession``; the
-    returned function builds the inputs from the context and turns the outputs into an
-    :class:`Inference` (prediction in the ego frame, cost parameters or None for hand-set).
-    """
-    ADAPTERS[format_name] = factory
-
-
-class OnnxModel:
-    """A learned model: verified ONNX sessions plus the adapter of its manifest's format."""
-
-    kind = "onnx"
-
-    def __init__(self, model_dir: Path, manifest: Manifest, threads: int) -> None:
-        paths = verify_files(model_dir, manifest)
-        import service.adapters  # noqa: F401  (registers the built-in formats)
-
-        factory = ADAPTERS.get(manifest.format)
-        if factory is None:
-            known = ", ".join(sorted(ADAPTERS)) or "none yet"
-            raise ModelLoadError(
-                f"{model_dir}: model format {manifest.format!r} has no adapter in this service "
-                f"(known: {known}); refusing to start rather than plan with a model it cannot run"
-            )
-        import onnxruntime as ort  # only where a learned model is configured
-
-        opts = predictor_session_options(ort, threads)
-        try:
-            self.sessions = {
-                name: ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"])
-                for name, p in paths.items()
-                if name.endswith(".onnx")
-            }
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise ModelLoadError(f"{model_dir}: onnxruntime cannot load the model: {exc}") from exc
-        self.model_dir = model_dir
-        self.manifest = manifest
-        self.threads = threads
-        self._infer = factory(self.sessions, manifest)
-        entry_sha = next(f.sha256 for f in manifest.files if f.path == manifest.entry)
-        self._ref = {"name": manifest.name, "version": manifest.version, "sha256": entry_sha}
-
-    @property
-    def ref(self) -> dict[str, str]:
-        return dict(self._ref)
-
-    def infer(self, ctx: DrivingContext) -> Inference:
-        return self._infer(ctx)
-
-    def describe(self) -> dict[str, Any]:
-        return {
-            **self.ref,
-            "kind": self.kind,
-            "format": self.manifest.format,
-            "predictor": f"onnx ({self.manifest.entry})",
-            "cost": self._describe_cost(),
-            "note": (
-                "learned predictor loaded from the manifest (every file's sha256 verified); "
-                + (
-                    "learned cost: the risk heads give the parameters per request"
-                    if self.manifest.raw.get("risk_heads")
-                    else "the cost is the hand-set one (the folder has no risk heads)"
-                )
-            ),
-            "model_dir": str(self.model_dir),
-            "threads": self.threads,
-            "manifest": self.manifest.raw,
-        }
-
-    def _describe_cost(self) -> dict[str, Any]:
-        heads = self.manifest.raw.get("risk_heads")
-        if not heads:
-            return {"learned": False, **describe_params(default_params())}
-        features = heads.get("state_features", ["speed", "speed_limit"])
-        return {
-            "learned": True,
-            "entry": heads.get("entry"),
-            "form": heads.get("form"),
-            "time_varying": (heads.get("head_config") or {}).get("time_varying"),
-            "parameters": f"per request, from the context feature and {features}",
-        }
-
-    def close(self) -> None:
-        self.sessions.clear()
-
-
-def predictor_session_options(ort: Any, threads: int) -> Any:
-    """onnxruntime session options of the model's graphs: every graph optimisation, one
-    sequential stream, ``threads`` intra-op threads (one per worker by default), the memory
-    arena and memory patterns on (buffers reused across runs). ``bench/session_options.py``
-    compares the alternatives on the AV2 frames (``docs/results.md``): none ran measurably
-    faster, and a second thread ran slower on the shared 2 cores."""
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.enable_cpu_mem_arena = True
-    opts.enable_mem_pattern = True
-    return opts
-
-
-def load_model(settings: Settings) -> PlanningModel:
-    """The model the settings name: the hand-set one where ``settings.model`` is ``handset``,
-    else the learned model of ``settings.model_dir``.
-
-    Raises:
-        ModelLoadError: the folder or its manifest is missing or unreadable, or it cannot be
-            served as it is (the service fails closed rather than plan with another model).
-    """
-    if settings.model == "handset":
-        return HandsetModel(settings.model_dir, "RISKMAP_MODEL=handset")
-    model_dir = settings.model_dir
-    hint = (
-        "point RISKMAP_MODEL_DIR at a model folder, or set RISKMAP_MODEL=handset to plan with "
-        "the hand-set cost and the constant-velocity predictor"
-    )
-    if not model_dir.is_dir():
-        raise ModelLoadError(f"model folder {model_dir} does not exist or is no folder: {hint}")
-    manifest_path = model_dir / MANIFEST_NAME
-    if not manifest_path.is_file():
-        raise ModelLoadError(f"model folder {model_dir} has no {MANIFEST_NAME}: {hint}")
-    return OnnxModel(model_dir, Manifest.load(manifest_path), settings.threads)
-
 
 # ---------------------------------------------------------------------------------------------
 # Sample-rate estimate
@@ -720,15 +398,10 @@ class PlanningRuntime:
 
 
 __all__ = [
-    "ADAPTERS",
     "AGENT_CLASSES",
     "AGENT_WEIGHT",
-    "MANIFEST_NAME",
-    "HandsetModel",
     "Inference",
-    "Manifest",
     "ModelLoadError",
-    "OnnxModel",
     "PlanOutcome",
     "PlanningModel",
     "PlanningRuntime",
@@ -736,9 +409,5 @@ __all__ = [
     "agent_class",
     "agent_factor",
     "load_model",
-    "predictor_session_options",
-    "register_adapter",
-    "sha256_file",
-    "verify_files",
     "warmup_request",
 ]

@@ -41,7 +41,7 @@ def test_environment_and_command(monkeypatch: pytest.MonkeyPatch) -> None:
     assert service_env(1, {"RISKMAP_WORKERS": "3"}, workers=1)["RISKMAP_WORKERS"] == "3"
     assert service_command(4321) == [sys.executable, "-m", "service"]
     assert service_command(4321, cli=True, workers=1) == [
-        *(sys.executable, "-m", "riskmap.cli", "serve"),
+        *(sys.executable, "-m", "service.cli", "serve"),
         *("--host", "127.0.0.1", "--port", "4321", "--workers", "1"),
     ]
     assert (REPO_ROOT / "service" / "__main__.py").is_file()

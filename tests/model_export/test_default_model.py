@@ -25,7 +25,7 @@ from riskmap.model_io import (
     OUTPUT_SPEC,
     PREDICTOR_FORMAT,
 )
-from service.runtime import Manifest, verify_files
+from service.inference import Manifest, verify_files
 
 ROOT = Path(__file__).resolve().parents[2]
 FOLDER = ROOT / "models" / "default"

@@ -61,7 +61,7 @@ def test_export_names_the_dynamic_axes_and_passes_the_checker(exported: tuple) -
 
 
 def test_manifest_lists_every_file_with_its_sha256(exported: tuple) -> None:
-    from service.runtime import Manifest, verify_files
+    from service.inference import Manifest, verify_files
 
     folder, _ = exported
     manifest = Manifest.load(folder / "manifest.json")
@@ -124,7 +124,7 @@ def test_the_service_runs_the_exported_folder_and_refuses_a_tampered_one(
     import shutil
 
     from riskmap.synthetic import straight_road
-    from service.runtime import ModelLoadError, load_model
+    from service.inference import ModelLoadError, load_model
     from service.settings import Settings
 
     folder, model = exported

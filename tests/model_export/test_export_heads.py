@@ -99,7 +99,7 @@ def test_parity_report_catches_different_heads(folder: tuple) -> None:
 
 
 def test_service_plans_with_the_exported_learned_cost(folder: tuple) -> None:
-    from service.runtime import load_model
+    from service.inference import load_model
     from service.settings import Settings
 
     path, model, heads = folder
@@ -132,7 +132,7 @@ def test_heads_of_another_width_are_refused_and_the_manifest_is_kept(
 
 
 def test_a_tampered_heads_file_stops_the_service(folder: tuple, tmp_path: Path) -> None:
-    from service.runtime import ModelLoadError, load_model
+    from service.inference import ModelLoadError, load_model
     from service.settings import Settings
 
     path, _, _ = folder
@@ -150,7 +150,7 @@ def test_state_features_that_disagree_with_the_graph_stop_the_service(
 ) -> None:
     """A manifest naming two state features for heads that take seven (a hand-edited or
     mixed-up folder) is refused at load, not served with a wrong state."""
-    from service.runtime import ModelLoadError, load_model
+    from service.inference import ModelLoadError, load_model
     from service.settings import Settings
 
     path, _, _ = folder

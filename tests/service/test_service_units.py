@@ -21,18 +21,15 @@ from service_helpers import launch, stop, valid_request
 from riskmap.prediction import constant_velocity
 from service import codecs
 from service.app import create_app
-from service.runtime import (
+from service.inference import (
     HandsetModel,
     Inference,
     ModelLoadError,
     OnnxModel,
-    PlanningRuntime,
-    SampleRateEstimator,
-    agent_class,
-    agent_factor,
     load_model,
     register_adapter,
 )
+from service.runtime import PlanningRuntime, SampleRateEstimator, agent_class, agent_factor
 from service.settings import REPO_ROOT, Settings
 
 with warnings.catch_warnings():  # starlette asks for httpx2, which is not a dependency here

@@ -19,7 +19,6 @@ from riskmap.context import DrivingContext
 from riskmap.features import FeatureSpec
 from riskmap.model_io import (
     OUTPUT_SPEC,
-    PREDICTOR_FORMAT,
     RISK_HEADS_INPUT_SPEC,
     RISK_HEADS_OUTPUT_SPEC,
     cost_params_from_outputs,
@@ -28,7 +27,8 @@ from riskmap.model_io import (
     risk_head_state,
 )
 from riskmap.situation import LEGACY_HEAD_STATE, check_state_features
-from service.runtime import Inference, InferFn, Manifest, ModelLoadError, register_adapter
+from service.inference.base import Inference, InferFn, ModelLoadError
+from service.inference.manifest import Manifest
 
 OUTPUT_NAMES = ("mu", "sigma", "rho", "probs")
 
@@ -104,6 +104,3 @@ def _risk_heads(sessions: dict[str, Any], manifest: Manifest) -> tuple[Any, str,
             f"{len(features)} state_features {list(features)}"
         )
     return session, form, features
-
-
-register_adapter(PREDICTOR_FORMAT, predictor_adapter)
