@@ -528,6 +528,16 @@ HANDSET_MODEL = {
 }
 
 
+def request_route_index(ctx: DrivingContext, route_index: NDArrayInt) -> NDArrayInt:
+    """(S,) each sample's line as an index into the request's ``map.route``: ``ctx.routes``
+    leaves out degenerate lines (``ctx.route_source`` maps them back), so the lattice's own
+    ``route_index`` (S,) is into ``ctx.routes``."""
+    src = ctx.route_source
+    if len(src) and src.tolist() != list(range(len(ctx.routes))):
+        return src[np.asarray(route_index, dtype=np.int64)]
+    return np.asarray(route_index, dtype=np.int64)
+
+
 def build_response(
     result: PlanResult,
     ctx: DrivingContext,
@@ -570,7 +580,7 @@ def build_response(
                 name: c.components[:, i].tolist() for i, name in enumerate(RISK_COMPONENTS)
             },
             "valid": result.valid.tolist(),
-            "route_index": result.lattice.route_index.tolist(),
+            "route_index": request_route_index(ctx, result.lattice.route_index).tolist(),
         }
         if return_level == "full":
             pts = result.lattice.xy[:, 1:]

@@ -19,8 +19,6 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from riskmap import _kernels
 from riskmap.allocator import tune_malloc
 from riskmap.context import DrivingContext
@@ -331,14 +329,6 @@ class PlanningRuntime:
             prediction=inference.prediction if opts.predictions else None,
         )
         out.pop("timing_ms", None)
-        if (
-            out.get("samples")
-            and len(ctx.route_source)
-            and ctx.route_source.tolist() != list(range(len(ctx.routes)))
-        ):  # a degenerate route line was dropped: index the request's map.route
-            out["samples"]["route_index"] = ctx.route_source[
-                np.asarray(out["samples"]["route_index"], dtype=np.int64)
-            ].tolist()
         head = codecs.encode_open(out, response.encoding)
         t5 = time.perf_counter()
         timing = stage_ms(

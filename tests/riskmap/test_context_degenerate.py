@@ -87,6 +87,22 @@ def test_a_degenerate_route_line_is_dropped_while_a_usable_one_remains(position:
     np.testing.assert_allclose(ctx.route_speed_limits, clean.route_speed_limits)
 
 
+@pytest.mark.parametrize("position", [0, 1, 3])
+def test_samples_index_the_request_route_when_a_line_is_dropped(position: int) -> None:
+    """``riskmap plan`` (plan_request) and the service build one answer: a sample's
+    ``route_index`` indexes the request's ``map.route``, the dropped stub never among them."""
+    from riskmap.planner import plan_request
+
+    doc = base()
+    d = copy.deepcopy(doc)
+    p = d["map"]["route"][0]["centerline"][0]
+    d["map"]["route"].insert(position, {"id": "stub", "centerline": [p, p]})
+    got = plan_request(d)["samples"]["route_index"]
+    ref = plan_request(doc)["samples"]["route_index"]
+    assert position not in got
+    assert [i - (i > position) for i in got] == ref
+
+
 def test_no_usable_route_line_is_refused() -> None:
     d = base()
     for line in d["map"]["route"]:
