@@ -46,12 +46,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from clients.local_service import LocalService  # noqa: E402
+from riskmap.contract import TIMING_KEYS  # noqa: E402
 from riskmap.synthetic import LANE_WIDTH, straight_road  # noqa: E402
 
 ORIGIN = (4000.0, -1400.0)
 HEADING = 0.7
 INTERSECTIONS = (-65.0, 35.0, 85.0, 135.0, 185.0)
-STAGES = ("decode", "context", "inference", "planning", "encode", "total")
+STAGES = TIMING_KEYS
 AV2_DIR = ROOT.parent / "shared" / "data" / "av2" / "motion_forecasting"
 KERNEL_VARIANTS = {"numpy": {"RISKMAP_KERNELS": "numpy"}, "compiled": {}}
 TARGETS = {  # issue #19, on the AV2 frames, JSON, client side

@@ -39,12 +39,12 @@ from foxglove.messages import FrameTransform, Grid, SceneUpdate
 
 from clients import recording_scene as scene
 from clients.results import PlanResult
-from riskmap.contract import ErrorResponse, PlanRequest, PlanResponse
+from riskmap.contract import TIMING_KEYS, ErrorResponse, PlanRequest, PlanResponse
 
 # what a recorded cycle must ask the service for: every sample's points and per-point risk
 # (the samples and the risk map) and the agents' predicted modes (docs/api.md)
 RECORD_OPTIONS: dict[str, Any] = {"return": "full", "predictions": True, "output_frame": "map"}
-STAGES: tuple[str, ...] = ("decode", "context", "inference", "planning", "encode", "total")
+STAGES: tuple[str, ...] = TIMING_KEYS
 DEFAULT_LIVE_PORT = 8765
 COMPRESSION = {"lz4": MCAPCompression.Lz4, "zstd": MCAPCompression.Zstd}
 

@@ -20,11 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from riskmap.contract import RISK_COMPONENTS, TRAJECTORY_STEPS, ModelInfo
+from riskmap.contract import RISK_COMPONENTS, TIMING_KEYS, TRAJECTORY_STEPS, ModelInfo
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
 TRAJECTORY_COLUMNS: tuple[str, ...] = ("t", "x", "y", "yaw", "v", "a")
-TIMING_STAGES: tuple[str, ...] = ("decode", "context", "inference", "planning", "encode", "total")
+TIMING_STAGES: tuple[str, ...] = TIMING_KEYS
 
 __all__ = [
     "RISK_COMPONENTS",

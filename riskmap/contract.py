@@ -338,7 +338,15 @@ class PredictionSet(BaseModel):
     rho: list[list[list[float]]] = Field(description="(N, M, 30) correlation of x and y.")
 
 
+# the stages of one plan cycle, in order, as ``timing_ms`` names them (and ``total``, arrival to
+# the answer); the one place they are spelled (the service, the CLI, the metrics, the clients)
+TIMING_STAGES: tuple[str, ...] = ("decode", "context", "inference", "planning", "encode")
+TIMING_KEYS: tuple[str, ...] = (*TIMING_STAGES, "total")
+
+
 class Timing(BaseModel):
+    """``timing_ms``: milliseconds per stage of :data:`TIMING_STAGES`, and ``total``."""
+
     decode: float = 0.0
     context: float = 0.0
     inference: float = 0.0

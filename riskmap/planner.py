@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from riskmap.context import ContextLimits, DrivingContext
-from riskmap.contract import RISK_COMPONENTS, PlanRequest, parse_request
+from riskmap.contract import RISK_COMPONENTS, TIMING_STAGES, PlanRequest, parse_request
 from riskmap.cost import CostBreakdown, CostParams, default_params, evaluate_cost
 from riskmap.geometry.polyline import ReferenceLine
 from riskmap.geometry.se2 import wrap_angle
@@ -624,7 +624,7 @@ def plan_request(
     t3 = time.perf_counter()
     result = plan(ctx, pred, params, req.options.num_samples)
     t4 = time.perf_counter()
-    timing = stage_ms(("decode", "context", "inference", "planning"), (t0, t1, t2, t3, t4))
+    timing = stage_ms(TIMING_STAGES[:4], (t0, t1, t2, t3, t4))  # no encode stage here
     timing["total"] = (t4 - t0) * 1e3
     return build_response(
         result,

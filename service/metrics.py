@@ -14,8 +14,9 @@ from prometheus_client.exposition import CONTENT_TYPE_LATEST
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from riskmap import _kernels
+from riskmap.contract import TIMING_KEYS
 
-STAGES: tuple[str, ...] = ("decode", "context", "inference", "planning", "encode", "total")
+STAGES: tuple[str, ...] = TIMING_KEYS
 # seconds: sub-millisecond stages (decode, encode) up to overruns of a 100 ms cycle
 STAGE_BUCKETS: tuple[float, ...] = (
     0.0001,

@@ -22,6 +22,7 @@ from typing import Any
 from riskmap import _kernels
 from riskmap.allocator import tune_malloc
 from riskmap.context import DrivingContext
+from riskmap.contract import TIMING_STAGES
 from riskmap.errors import MalformedBodyError, RequestError
 from riskmap.planner import build_response, plan, plan_trajectory, stage_ms
 from riskmap.synthetic import LANE_WIDTH, straight_road
@@ -331,9 +332,7 @@ class PlanningRuntime:
         out.pop("timing_ms", None)
         head = codecs.encode_open(out, response.encoding)
         t5 = time.perf_counter()
-        timing = stage_ms(
-            ("decode", "context", "inference", "planning", "encode"), (t0, t1, t2, t3, t4, t5)
-        )
+        timing = stage_ms(TIMING_STAGES, (t0, t1, t2, t3, t4, t5))
         timing["total"] = (t5 - t_start) * 1e3
         timing = {k: round(v, 3) for k, v in timing.items()}
         body = codecs.close_document(head, "timing_ms", timing)
