@@ -365,8 +365,8 @@ def test_blocked_evaluation_equals_one_pass(monkeypatch: pytest.MonkeyPatch) -> 
     p_one = collision_probability(ctx, pred, lat)
     sdf_one = meas.obstacle_distance(ctx, xy, yaw)
     assert p_one.max() > 0.5 and sdf_one.min() < 0.0  # both measurements have work to do
-    monkeypatch.setattr(meas, "BLOCK_ELEMENTS", 4000)
-    monkeypatch.setattr(meas, "PAIR_BLOCK", 50)
+    monkeypatch.setattr(meas.blocks, "BLOCK_ELEMENTS", 4000)
+    monkeypatch.setattr(meas.collision, "PAIR_BLOCK", 50)
     assert len(meas.row_blocks(lat.count, 30 * 12)) > 20
     np.testing.assert_allclose(collision_probability(ctx, pred, lat), p_one, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(meas.obstacle_distance(ctx, xy, yaw), sdf_one)
