@@ -35,7 +35,13 @@ from typing import Any
 import numpy as np
 
 from riskmap.contract import AGENT_TYPES, LIGHT_STATES, MAX_HISTORY_ROWS
-from riskmap.geometry.polyline import segment_distance
+from riskmap.geometry.polyline import (
+    join_polylines,
+    nearest_on_polylines,
+    project_points,
+    segment_distance,
+    slice_polyline,
+)
 from riskmap.scene import Lane, Scene, SceneError
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
@@ -52,36 +58,6 @@ DRIVABLE = ("vehicle", "bus")
 # ---------------------------------------------------------------------------------------------
 # Polyline helpers (all (P, 2) map frame, metres)
 # ---------------------------------------------------------------------------------------------
-def _project(points: NDArrayF64, line: NDArrayF64) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
-    """Project points (M, 2) on a polyline (P, 2).
-
-    Returns distance (M,) m, station along the line (M,) m, segment heading (M,) rad.
-    """
-    d, u = segment_distance(points, line[:-1], line[1:])
-    seg = np.argmin(d, axis=1)
-    rows = np.arange(points.shape[0])
-    delta = np.diff(line, axis=0)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(delta, axis=1))])
-    station = s[seg] + u[rows, seg] * (s[seg + 1] - s[seg])
-    return d[rows, seg], station, np.arctan2(delta[seg, 1], delta[seg, 0])
-
-
-def _slice(line: NDArrayF64, s0: float, s1: float) -> NDArrayF64:
-    """The part of polyline (P, 2) between stations s0 < s1 (m, clipped to the line), (Q, 2)."""
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
-    s0, s1 = max(s0, 0.0), min(s1, s[-1])
-    inner = line[(s > s0) & (s < s1)]
-    ends = np.stack([np.interp([s0, s1], s, line[:, 0]), np.interp([s0, s1], s, line[:, 1])], 1)
-    return np.concatenate([ends[:1], inner, ends[1:]])
-
-
-def _concat(lines: list[NDArrayF64]) -> NDArrayF64:
-    """Join polylines end to start into one (P, 2), dropping repeated joint points (< 1 cm)."""
-    out = np.concatenate(lines)
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(out, axis=0), axis=1) > 0.01])
-    return out[keep]
-
-
 def _turning(line: NDArrayF64) -> float:
     """Total absolute heading change along a polyline (P, 2), rad."""
     h = np.arctan2(*np.diff(line, axis=0)[:, ::-1].T)
@@ -93,20 +69,6 @@ def _min_distance(xy: NDArrayF64, poly: NDArrayF64, closed: bool) -> float:
     b = np.roll(poly, -1, axis=0) if closed else poly[1:]
     a = poly if closed else poly[:-1]
     return float(segment_distance(xy[None], a, b)[0].min())
-
-
-def _nearest_on_lines(xy: NDArrayF64, lines: list[NDArrayF64]) -> tuple[NDArrayF64, NDArrayF64]:
-    """Distance (L,) m from point xy (2,) to each of L polylines (P_i, 2), and the heading (L,)
-    rad of each line's closest segment; one vectorised pass over all segments."""
-    a = np.concatenate([ln[:-1] for ln in lines])
-    b = np.concatenate([ln[1:] for ln in lines])
-    counts = np.array([len(ln) - 1 for ln in lines])
-    owner = np.repeat(np.arange(len(lines)), counts)
-    d = segment_distance(xy[None], a, b)[0][0]
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    best = np.lexsort((d, owner))[first]  # per line, its segment nearest to xy
-    delta = b[best] - a[best]
-    return d[best], np.arctan2(delta[:, 1], delta[:, 0])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -132,7 +94,7 @@ def _best_path(
     ``ego_xy`` (2,) m; ``fit_xy`` (M, 2) m: the ego's position and logged future positions the
     line should pass near. The line runs ``ROUTE_BEHIND_M`` behind the ego to ``need`` ahead.
     """
-    s0 = float(_project(ego_xy[None], start.centerline)[1][0])
+    s0 = float(project_points(ego_xy[None], start.centerline)[1][0])
     paths: list[list[str]] = []
     stack = [([start.id], _length(start.centerline) - s0)]
     while stack and len(paths) < MAX_PATHS:
@@ -144,8 +106,10 @@ def _best_path(
         stack.extend(([*ids, s], reach + _length(lanes[s].centerline)) for s in reversed(nxt))
     best: _RouteLine | None = None
     for ids in paths:
-        line = _slice(_concat([lanes[i].centerline for i in ids]), s0 - ROUTE_BEHIND_M, s0 + need)
-        score = float(_project(fit_xy, line)[0].mean()) + TURN_PENALTY * _turning(line)
+        line = slice_polyline(
+            join_polylines([lanes[i].centerline for i in ids]), s0 - ROUTE_BEHIND_M, s0 + need
+        )
+        score = float(project_points(fit_xy, line)[0].mean()) + TURN_PENALTY * _turning(line)
         if best is None or score < best.score:
             best = _RouteLine(ids, line, score)
     assert best is not None
@@ -171,7 +135,7 @@ def _route(scene: Scene, k: int, route_ahead_s: float, route_margin_m: float) ->
         line = ego_xy + np.array([[-ROUTE_BEHIND_M], [need]]) * heading
         return [_RouteLine(["ego-heading"], line, 0.0)]
     cand = list(drivable.values())
-    dist, heading = _nearest_on_lines(ego_xy, [ln.centerline for ln in cand])
+    dist, heading = nearest_on_polylines(ego_xy, [ln.centerline for ln in cand])
     ok = np.cos(heading - ego_yaw) > ALIGN_COS
     if not ok.any():
         ok[:] = True
@@ -185,7 +149,7 @@ def _route(scene: Scene, k: int, route_ahead_s: float, route_margin_m: float) ->
     for side in (current.left_id, current.right_id):
         if side is None or side not in drivable:
             continue
-        _, _, hs = _project(ego_xy[None], drivable[side].centerline)
+        _, _, hs = project_points(ego_xy[None], drivable[side].centerline)
         if np.cos(hs[0] - ego_yaw) > ALIGN_COS:
             lines.append(_best_path(drivable[side], drivable, ego_xy, fit_xy, need))
     return lines
@@ -277,7 +241,9 @@ def extract_request(
         route_doc.append(item)
 
     m = scene.map
-    lane_dist = _nearest_on_lines(ego_xy, [ln.centerline for ln in m.lanes])[0] if m.lanes else []
+    lane_dist = (
+        nearest_on_polylines(ego_xy, [ln.centerline for ln in m.lanes])[0] if m.lanes else []
+    )
     return {
         "request_id": f"{scene.scene_id}/{k}",
         "ego": {

@@ -38,9 +38,10 @@ The modules, in the order an episode uses them:
 Exit status: 0 done; 1 the service could not be reached (or every episode failed); 2 a usage
 error.
 
-Private helpers of other modules used here (imported, not copied): ``riskmap.extract._concat``,
-``_project``, ``_slice`` (polylines), ``riskmap.sim.simulate._sumo_args`` (SUMO's options),
-``_lights`` (per-lane light states), ``_obstacles`` (parked-car boxes), ``_LIGHT_LUT``.
+Helpers of other modules used here (imported, not copied): ``riskmap.geometry.polyline``'s
+``join_polylines``, ``project_points``, ``slice_polyline``; ``riskmap.sim.simulate``'s ``sumo_args``
+(SUMO's options), ``lane_lights`` (per-lane light states), ``parked_obstacles`` (parked-car
+boxes), ``LIGHT_LUT``.
 """
 
 from __future__ import annotations

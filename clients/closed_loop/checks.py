@@ -43,11 +43,11 @@ from clients.closed_loop.route import _edge_of, segment_crossings
 from riskmap.metrics import boxes_overlap
 from riskmap.sim.netmap import NetMap, SignalGroup
 from riskmap.sim.simulate import (
-    _LIGHT_LUT,
+    LIGHT_LUT,
     RED,
     UNKNOWN,
     YELLOW,
-    _lights,
+    lane_lights,
 )
 from riskmap.types import NDArrayF64
 
@@ -165,14 +165,14 @@ class _CheckMixin:
             nxt = self.route_edges[i + 1] if i + 1 < len(self.route_edges) else None
         links = self.controlled_links.get(g.tls_id, [])
         codes = [
-            int(_LIGHT_LUT[ord(state[i])])
+            int(LIGHT_LUT[ord(state[i])])
             for i, lk in enumerate(links)
             if i < len(state)
             and any(a == g.lane_id and nxt is not None and _edge_of(b) == nxt for a, b, _ in lk)
         ]
         if codes:
             return max(codes)  # one movement; its links share a state
-        lights, _ = _lights(NetMap(signals=[g]), SimpleNamespace(lights={g.tls_id: [state]}), 1)
+        lights, _ = lane_lights(NetMap(signals=[g]), SimpleNamespace(lights={g.tls_id: [state]}), 1)
         return int(lights[0].states[0]) if lights and state else UNKNOWN
 
     # -- the loop -------------------------------------------------------------------------------

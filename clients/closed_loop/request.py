@@ -21,7 +21,7 @@ from riskmap.scene import Lane, Scene, SceneMap, Tracks, TrafficLight
 from riskmap.sim.netmap import NetMap
 from riskmap.sim.simulate import (
     VEHICLE,
-    _lights,
+    lane_lights,
 )
 from riskmap.types import NDArrayF64
 
@@ -119,7 +119,7 @@ class _RequestMixin:
         idx = np.flatnonzero(np.linalg.norm(mid - xy, axis=1) <= radius)
         groups = [self.signals[i] for i in idx]
         states = {g.tls_id: [self.tls_state[g.tls_id]] for g in groups}
-        lights, _ = _lights(NetMap(signals=groups), SimpleNamespace(lights=states), 1)
+        lights, _ = lane_lights(NetMap(signals=groups), SimpleNamespace(lights=states), 1)
         return lights
 
     def request(self, step: int) -> dict[str, Any]:

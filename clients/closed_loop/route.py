@@ -8,8 +8,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from riskmap.extract import _concat, _project, _slice
-from riskmap.geometry.polyline import segment_distance
+from riskmap.geometry.polyline import (
+    join_polylines,
+    project_points,
+    segment_distance,
+    slice_polyline,
+)
 from riskmap.scene import Lane
 from riskmap.types import NDArrayBool, NDArrayF64
 
@@ -199,7 +203,7 @@ class RouteChain:
     def build(cls, lanes: dict[str, Lane], ids: list[str]) -> RouteChain:
         lines = [lanes[i].centerline for i in ids]
         lengths = np.array([np.linalg.norm(np.diff(ln, axis=0), axis=1).sum() for ln in lines])
-        line = _concat(lines)
+        line = join_polylines(lines)
         st = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
         # chain joins may add a short lateral jump; scale lane ends onto the joined length
         ends = np.cumsum(lengths) * (st[-1] / max(float(lengths.sum()), 1e-9))
@@ -213,11 +217,11 @@ class RouteChain:
         """(station m, distance m) of point ``xy`` (2,) on the chain within [near - behind,
         near + ahead] (a window, so that a route passing itself cannot jump)."""
         s0 = max(near - behind, 0.0)
-        part = _slice(self.line, s0, min(near + ahead, self.length))
+        part = slice_polyline(self.line, s0, min(near + ahead, self.length))
         if part.shape[0] < 2 or np.linalg.norm(part[-1] - part[0]) < 1e-6:
             d = float(np.linalg.norm(self.line[-1] - xy))
             return self.length, d
-        dist, station, _ = _project(xy[None], part)
+        dist, station, _ = project_points(xy[None], part)
         return s0 + float(station[0]), float(dist[0])
 
     def points_at(self, s: NDArrayF64) -> NDArrayF64:

@@ -37,7 +37,7 @@ from clients.closed_loop.routes import (
     vehicle_successors,
 )
 from clients.closed_loop.tracker import Tracker
-from riskmap.extract import _project
+from riskmap.geometry.polyline import project_points
 from riskmap.scene import Lane, StaticObstacle
 from riskmap.sim._tools import import_libsumo
 from riskmap.sim.kinds import World, build_world
@@ -47,9 +47,9 @@ from riskmap.sim.simulate import (
     VCLASS_TYPE,
     VEHICLE,
     SimConfig,
-    _obstacles,
-    _sumo_args,
     add_parked,
+    parked_obstacles,
+    sumo_args,
 )
 from riskmap.sim.traffic import TrafficMix, choose_parking, make_trips
 
@@ -84,7 +84,7 @@ class _WorldMixin:
         import traci.constants as tc
 
         self.tc = tc
-        args = _sumo_args(self.sim_cfg, seed, world.net, vtypes, routes, self.work, len(parking))
+        args = sumo_args(self.sim_cfg, seed, world.net, vtypes, routes, self.work, len(parking))
         ls.start([*args, "--collision.mingap-factor", "0"])
         self.started = True
         self.parked_ids: list[str] = add_parked(ls, parking)
@@ -182,7 +182,7 @@ class _WorldMixin:
                         ls.vehicle.getWidth(vid),
                     )
                 )
-        return _obstacles(SimpleNamespace(parked=rows))
+        return parked_obstacles(SimpleNamespace(parked=rows))
 
     def _select_ego(self) -> tuple[str, RouteDraw] | None:
         """The ego and its route: among the passenger cars on a normal lane with 1.5 s of
@@ -282,7 +282,9 @@ class _WorldMixin:
         self.route_signals = [(e, by_edge[e]) for e in self.route_edges if e in by_edge]
         corners = [ob.polygon for ob in self.parked_boxes]
         r.parked_near_route = sum(
-            1 for c in corners if float(_project(c, self.chain.line)[0].min()) <= PARKED_NEAR_M
+            1
+            for c in corners
+            if float(project_points(c, self.chain.line)[0].min()) <= PARKED_NEAR_M
         )
         self.speeds: list[float] = [float(ls.vehicle.getSpeed(ego))]
         if self.cfg.driver != "sumo":

@@ -45,6 +45,52 @@ def segment_distance(
     return np.linalg.norm(points[:, None, :] - closest, axis=-1), u
 
 
+def project_points(
+    points: NDArrayF64, line: NDArrayF64
+) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
+    """Project points (M, 2) on a polyline (P, 2).
+
+    Returns distance (M,) m, station along the line (M,) m, segment heading (M,) rad.
+    """
+    d, u = segment_distance(points, line[:-1], line[1:])
+    seg = np.argmin(d, axis=1)
+    rows = np.arange(points.shape[0])
+    delta = np.diff(line, axis=0)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(delta, axis=1))])
+    station = s[seg] + u[rows, seg] * (s[seg + 1] - s[seg])
+    return d[rows, seg], station, np.arctan2(delta[seg, 1], delta[seg, 0])
+
+
+def slice_polyline(line: NDArrayF64, s0: float, s1: float) -> NDArrayF64:
+    """The part of polyline (P, 2) between stations s0 < s1 (m, clipped to the line), (Q, 2)."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    s0, s1 = max(s0, 0.0), min(s1, s[-1])
+    inner = line[(s > s0) & (s < s1)]
+    ends = np.stack([np.interp([s0, s1], s, line[:, 0]), np.interp([s0, s1], s, line[:, 1])], 1)
+    return np.concatenate([ends[:1], inner, ends[1:]])
+
+
+def join_polylines(lines: list[NDArrayF64]) -> NDArrayF64:
+    """Join polylines end to start into one (P, 2), dropping repeated joint points (< 1 cm)."""
+    out = np.concatenate(lines)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(out, axis=0), axis=1) > 0.01])
+    return out[keep]
+
+
+def nearest_on_polylines(xy: NDArrayF64, lines: list[NDArrayF64]) -> tuple[NDArrayF64, NDArrayF64]:
+    """Distance (L,) m from point xy (2,) to each of L polylines (P_i, 2), and the heading (L,)
+    rad of each line's closest segment; one vectorised pass over all segments."""
+    a = np.concatenate([ln[:-1] for ln in lines])
+    b = np.concatenate([ln[1:] for ln in lines])
+    counts = np.array([len(ln) - 1 for ln in lines])
+    owner = np.repeat(np.arange(len(lines)), counts)
+    d = segment_distance(xy[None], a, b)[0][0]
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    best = np.lexsort((d, owner))[first]  # per line, its segment nearest to xy
+    delta = b[best] - a[best]
+    return d[best], np.arctan2(delta[:, 1], delta[:, 0])
+
+
 def arc_length(points: NDArrayF64) -> NDArrayF64:
     """Cumulative arc length (P,) in metres of a polyline (P, 2), starting at 0."""
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)

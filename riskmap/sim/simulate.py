@@ -89,7 +89,7 @@ VCLASS_TYPE: dict[str, int] = {
     "pedestrian": PEDESTRIAN,
 }
 # SUMO signal characters -> LIGHT_STATES codes
-_LIGHT_LUT = np.full(256, UNKNOWN, dtype=np.int64)
+LIGHT_LUT = np.full(256, UNKNOWN, dtype=np.int64)
 for _ch, _code in {
     "G": GREEN,
     "g": GREEN,
@@ -99,7 +99,7 @@ for _ch, _code in {
     "u": RED,
     "s": RED,
 }.items():
-    _LIGHT_LUT[ord(_ch)] = _code
+    LIGHT_LUT[ord(_ch)] = _code
 
 _SIMULATIONS_IN_PROCESS = 0
 
@@ -152,7 +152,7 @@ class _RawLog:
     timings: dict[str, float]
 
 
-def _sumo_args(
+def sumo_args(
     config: SimConfig,
     seed: int,
     net: Path,
@@ -251,7 +251,7 @@ def _run_sumo(
     import traci.constants as tc
 
     t0 = time.perf_counter()
-    ls.start(_sumo_args(config, seed, net, vtypes, routes, workdir, len(parking)))
+    ls.start(sumo_args(config, seed, net, vtypes, routes, workdir, len(parking)))
     try:
         parked_ids = add_parked(ls, parking)
         parked_set = set(parked_ids)
@@ -567,7 +567,7 @@ def _tracks(raw: _RawLog, K: int, dt: float, sigma_s: float) -> tuple[Tracks, di
     return tracks, extra
 
 
-def _lights(netmap: NetMap, raw: _RawLog, K: int) -> tuple[list[TrafficLight], float]:
+def lane_lights(netmap: NetMap, raw: _RawLog, K: int) -> tuple[list[TrafficLight], float]:
     """TrafficLight per signal group with its (K,) states; and the disagreement fraction."""
     codes: dict[str, np.ndarray] = {}
     for tls, states in raw.lights.items():
@@ -575,7 +575,7 @@ def _lights(netmap: NetMap, raw: _RawLog, K: int) -> tuple[list[TrafficLight], f
             continue
         width = len(states[0])
         buf = np.frombuffer("".join(states).encode("ascii"), dtype=np.uint8)
-        codes[tls] = _LIGHT_LUT[buf.reshape(K, width)]
+        codes[tls] = LIGHT_LUT[buf.reshape(K, width)]
     out: list[TrafficLight] = []
     disagree = total = 0
     for g in netmap.signals:
@@ -604,7 +604,7 @@ def _box(center: NDArrayF64, yaw: float, length: float, width: float) -> NDArray
     return center + local @ np.array([[c, s], [-s, c]])
 
 
-def _obstacles(raw: _RawLog) -> list[StaticObstacle]:
+def parked_obstacles(raw: _RawLog) -> list[StaticObstacle]:
     out = []
     for vid, x, y, angle, length, width in raw.parked:
         yaw = float(compass_to_yaw(np.array(angle)))
@@ -676,12 +676,12 @@ def simulate(config: SimConfig, seed: int, workdir: Path) -> Scene:
     if not raw.ids:
         raise SimError(f"seed {seed}: nothing moved in the recorded window")
     tracks, extra = _tracks(raw, K, config.step_s, config.smooth_sigma_s)
-    lights, disagreement = _lights(netmap, raw, K)
+    lights, disagreement = lane_lights(netmap, raw, K)
     scene_map = SceneMap(
         lanes=netmap.lanes,
         crosswalks=netmap.crosswalks,
         traffic_lights=lights,
-        static_obstacles=_obstacles(raw),
+        static_obstacles=parked_obstacles(raw),
     )
     n_vehicles = int((tracks.types == VEHICLE).sum())
     timings = {

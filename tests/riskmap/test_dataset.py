@@ -36,10 +36,9 @@ from riskmap.dataset import (
     store_features,
     sumo_split,
     vehicle_tracks,
-    window_frames,
     write_scenes,
 )
-from riskmap.extract import extract_request, extract_truth, frames_with_history
+from riskmap.extract import extract_request, extract_truth, frames_with_history, window_frames
 from riskmap.features import featurize
 from riskmap.scene import Lane, Scene, SceneMap, StaticObstacle, Tracks, TrafficLight
 

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from riskmap.contract import AGENT_TYPES, parse_request
-from riskmap.extract import _nearest_on_lines, _project, extract_request, extract_truth
+from riskmap.extract import extract_request, extract_truth
+from riskmap.geometry.polyline import nearest_on_polylines, project_points
 from riskmap.metrics import collision_rates
 from riskmap.scene import Scene, SceneError
 from riskmap.sim.simulate import compass_to_yaw, local_linear, rear_from_path, runs
@@ -217,7 +218,7 @@ def test_scene_is_valid_and_complete(scenes: dict[str, Scene]) -> None:
     assert not any(t.startswith("parked") for t in tr.track_ids)
     for ob in obstacles:  # a car-sized box standing on a vehicle lane
         centre = ob.polygon.mean(axis=0)
-        dist, _ = _nearest_on_lines(centre, [ln.centerline for ln in vehicle])
+        dist, _ = nearest_on_polylines(centre, [ln.centerline for ln in vehicle])
         assert dist.min() < 0.3
         sides = np.linalg.norm(np.diff(np.vstack([ob.polygon, ob.polygon[:1]]), axis=0), axis=1)
         assert 1.5 < sides.min() < sides.max() < 6.0
@@ -255,7 +256,7 @@ def test_positions_are_box_centres(scenes: dict[str, Scene]) -> None:
     cand = np.argwhere(V & veh[:, None] & (speed > 3.0))
     offsets = []
     for n, k in cand[rng.choice(len(cand), size=min(400, len(cand)), replace=False)]:
-        dist, heading = _nearest_on_lines(S[n, k, :2], vehicle_lanes)
+        dist, heading = nearest_on_polylines(S[n, k, :2], vehicle_lanes)
         dyaw = np.abs(np.angle(np.exp(1j * (heading - S[n, k, 2]))))
         ok = dyaw < np.radians(20)
         i = np.flatnonzero(ok)[np.argmin(dist[ok])]
@@ -296,7 +297,7 @@ def test_extract_request_from_sumo_scene(scenes: dict[str, Scene]) -> None:
         req = parse_request(doc)
         assert len(req.ego.states) == 16
         line = np.asarray(doc["map"]["route"][0]["centerline"])
-        near.append(float(_project(s.tracks.states[n, k, :2][None], line)[0][0]))
+        near.append(float(project_points(s.tracks.states[n, k, :2][None], line)[0][0]))
         assert doc["map"]["route"][0].get("speed_limit") is not None
     assert np.mean(np.array(near) < 1.5) >= 0.9, near
     assert np.max(near) < 4.0
