@@ -41,14 +41,9 @@ from clients.closed_loop.config import (
 )
 from clients.closed_loop.route import _edge_of, segment_crossings
 from riskmap.metrics import boxes_overlap
+from riskmap.sim.conversion import LIGHT_LUT, RED, UNKNOWN, YELLOW
 from riskmap.sim.netmap import NetMap, SignalGroup
-from riskmap.sim.simulate import (
-    LIGHT_LUT,
-    RED,
-    UNKNOWN,
-    YELLOW,
-    lane_lights,
-)
+from riskmap.sim.simulate import lane_lights
 from riskmap.types import NDArrayF64
 
 STUCK_STEPS = round(STUCK_S / DT)  # steps of a stretch that is not yet "stuck"

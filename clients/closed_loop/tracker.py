@@ -7,11 +7,7 @@ from collections.abc import Callable
 import numpy as np
 
 from clients.closed_loop.config import BUFFER
-from riskmap.sim.simulate import (
-    JUMP_M,
-    compass_to_yaw,
-    rear_from_path,
-)
+from riskmap.sim.conversion import JUMP_M, compass_to_yaw, rear_from_path
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
 

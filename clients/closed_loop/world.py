@@ -40,17 +40,10 @@ from clients.closed_loop.tracker import Tracker
 from riskmap.geometry.polyline import project_points
 from riskmap.scene import Lane, StaticObstacle
 from riskmap.sim._tools import import_libsumo
+from riskmap.sim.conversion import PEDESTRIAN, VCLASS_TYPE
 from riskmap.sim.kinds import World, build_world
 from riskmap.sim.netmap import NetMap, SignalGroup, read_net_map
-from riskmap.sim.simulate import (
-    PEDESTRIAN,
-    VCLASS_TYPE,
-    VEHICLE,
-    SimConfig,
-    add_parked,
-    parked_obstacles,
-    sumo_args,
-)
+from riskmap.sim.simulate import VEHICLE, SimConfig, add_parked, parked_obstacles, sumo_args
 from riskmap.sim.traffic import TrafficMix, choose_parking, make_trips
 
 PARKED_NEAR_M = 3.0  # m: a parked car this close to the lane chain is on the route

@@ -37,7 +37,7 @@ def test_episode_seeds_are_test_split_networks() -> None:
 
 
 def test_yaw_to_compass_inverts_sumo_angles() -> None:
-    from riskmap.sim.simulate import compass_to_yaw
+    from riskmap.sim.conversion import compass_to_yaw
 
     for yaw in np.linspace(-3.1, 3.1, 13):
         back = float(compass_to_yaw(np.array(sl.yaw_to_compass(float(yaw)))))

@@ -19,7 +19,7 @@ from riskmap.extract import extract_request, extract_truth
 from riskmap.geometry.polyline import nearest_on_polylines, project_points
 from riskmap.metrics import collision_rates
 from riskmap.scene import Scene, SceneError
-from riskmap.sim.simulate import compass_to_yaw, local_linear, rear_from_path, runs
+from riskmap.sim.conversion import compass_to_yaw, local_linear, rear_from_path, runs
 
 # the module, not the function riskmap.sim.simulate that the package exports under its name
 sim_module = importlib.import_module("riskmap.sim.simulate")

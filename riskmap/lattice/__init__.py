@@ -26,15 +26,31 @@ import numpy as np
 
 from riskmap import _kernels
 from riskmap.context import DrivingContext
-from riskmap.contract import DT, TRAJECTORY_STEPS
+from riskmap.contract import DT
 from riskmap.geometry.polyline import ReferenceLine
 from riskmap.geometry.se2 import wrap_angle
+from riskmap.lattice.frenet import (
+    cartesian_states,
+    frenet_start,
+    frenet_to_cartesian,
+    heading_offset,
+)
+from riskmap.lattice.polynomials import (
+    HORIZON_S,
+    STEPS,
+    STOP_MIN_TRAVEL_M,
+    T_GRID,
+    LateralBasis,
+    lateral_basis,
+    lateral_lines,
+    lateral_profiles,
+    poly_eval,
+    quartic_coefficients,
+    quintic_coefficients,
+    stops_in_arc_length,
+)
 from riskmap.lowspeed import LOW_SPEED, lowspeed_states
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
-
-HORIZON_S = 3.0
-STEPS = TRAJECTORY_STEPS
-T_GRID: NDArrayF64 = np.round(np.arange(STEPS + 1) * DT, 10)  # (31,)
 
 
 @dataclass(frozen=True)
@@ -108,202 +124,6 @@ class Lattice:
         return len(self.route_index)
 
 
-# --------------------------------------------------------------------------------------------
-# Closed forms
-# --------------------------------------------------------------------------------------------
-def quintic_coefficients(
-    x0: float | NDArrayF64,
-    v0: float | NDArrayF64,
-    a0: float | NDArrayF64,
-    x_end: NDArrayF64,
-    T: float | NDArrayF64,
-) -> NDArrayF64:
-    """Quintic x(t) = sum c_i t^i from (x0, v0, a0) at 0 to (x_end, 0, 0) at T.
-
-    Args:
-        x0, v0, a0: the start (scalars, or arrays broadcasting with ``x_end`` and T);
-        x_end: (n,) end positions; T: end time (s), a scalar or an array broadcasting with
-            ``x_end`` (e.g. (k, 1) for k end times).
-
-    Returns:
-        (..., 6) coefficients c0..c5, ``...`` the broadcast shape of the start, x_end and T
-        ((n,) for scalars).
-    """
-    x_end = np.asarray(x_end, dtype=np.float64)
-    T = np.asarray(T, dtype=np.float64)
-    c0, c1, c2 = x0, v0, a0 / 2.0
-    # residuals of the end conditions after the known terms
-    r0 = x_end - (c0 + c1 * T + c2 * T**2)
-    r1 = -(c1 + 2 * c2 * T)
-    r2 = -(2 * c2)
-    T2, T3, T4, T5 = T**2, T**3, T**4, T**5
-    c3 = (10 * r0 - 4 * r1 * T + 0.5 * r2 * T2) / T3
-    c4 = (-15 * r0 + 7 * r1 * T - r2 * T2) / T4
-    c5 = (6 * r0 - 3 * r1 * T + 0.5 * r2 * T2) / T5
-    c3, c4, c5 = np.broadcast_arrays(c3, c4, c5)
-    known = [np.full(c3.shape, c) for c in (c0, c1, c2)]
-    return np.stack((*known, c3, c4, c5), axis=-1)
-
-
-def quartic_coefficients(
-    x0: float | NDArrayF64,
-    v0: float | NDArrayF64,
-    a0: float | NDArrayF64,
-    v_end: NDArrayF64,
-    T: NDArrayF64,
-) -> NDArrayF64:
-    """Quartic x(t) = sum c_i t^i from (x0, v0, a0) at 0 to speed v_end, acceleration 0 at T.
-
-    Args:
-        x0, v0, a0: the start (scalars, or arrays broadcasting with ``v_end``, e.g. (R, 1)
-            for R starts); v_end: (n,) end speeds; T: (n,) end times (s).
-
-    Returns:
-        (..., n, 5) coefficients c0..c4 ((n, 5) for scalar starts).
-    """
-    v_end = np.asarray(v_end, dtype=np.float64)
-    T = np.broadcast_to(np.asarray(T, dtype=np.float64), v_end.shape)
-    c0, c1, c2 = x0, v0, a0 / 2.0
-    r1 = v_end - (c1 + 2 * c2 * T)  # = 3 c3 T^2 + 4 c4 T^3
-    r2 = -(2 * c2)  # = 6 c3 T + 12 c4 T^2
-    c3 = (3 * r1 - r2 * T) / (3 * T**2)
-    c4 = (r2 * T - 2 * r1) / (4 * T**3)
-    c3, c4 = np.broadcast_arrays(c3, c4)
-    known = [np.full(c3.shape, c) for c in (c0, c1, c2)]
-    return np.stack((*known, c3, c4), axis=-1)
-
-
-def poly_eval(coef: NDArrayF64, t: NDArrayF64) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
-    """Value, first and second derivative of polynomials coef (n, k) at times t (m,) -> (n, m)."""
-    k = coef.shape[1]
-    powers = np.arange(k)
-    tp = t[None, :] ** powers[:, None]  # (k, m)
-    x = coef @ tp
-    d1c = coef[:, 1:] * powers[1:]
-    xd = d1c @ tp[: k - 1]
-    d2c = coef[:, 2:] * (powers[2:] * (powers[2:] - 1))
-    xdd = d2c @ tp[: k - 2]
-    return x, xd, xdd
-
-
-LateralBasis = tuple[NDArrayF64, NDArrayInt, NDArrayF64, NDArrayBool]
-
-
-def lateral_basis(t_end: NDArrayF64) -> LateralBasis:
-    """What :func:`lateral_profiles` needs of the end times ``t_end`` (n_long,) s, the same for
-    every line: the distinct end times (n_ends,), which of them each profile has (n_long,),
-    the powers 0..5 of min(t, end) (n_ends, 31, 6) and where t is past the end
-    (n_ends, 1, 31)."""
-    ends, which = np.unique(t_end, return_inverse=True)
-    t = np.minimum(T_GRID[None, :], ends[:, None])  # (n_ends, 31)
-    tp = t[..., None] ** np.arange(6)  # (n_ends, 31, 6)
-    held = (ends[:, None] < T_GRID[None, :])[:, None, :]  # (n_ends, 1, 31)
-    return ends, which, tp, held
-
-
-def lateral_profiles(
-    d0: float,
-    d0_dot: float,
-    d0_ddot: float,
-    offsets: NDArrayF64,
-    t_end: NDArrayF64,
-    basis: LateralBasis | None = None,
-) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
-    """Lateral quintics for every (offset i, longitudinal profile j), m, m/s, m/s^2.
-
-    Profile j's lateral motion ends with its longitudinal one (T for speed profiles, the stop
-    time for stopping profiles) and then holds, so a stopped car does not slide sideways.
-
-    Args:
-        offsets: (n_d,) end offsets; t_end: (n_long,) end times (s); basis:
-            :func:`lateral_basis` of ``t_end`` where the caller has it (several lines).
-
-    Returns:
-        d, d_dot, d_ddot, each (n_d, n_long, 31) on ``T_GRID``.
-    """
-    ends, which, tp, held = lateral_basis(t_end) if basis is None else basis
-    # one quintic family per distinct end time: coefficients (n_ends, n_d, 6)
-    coef = quintic_coefficients(d0, d0_dot, d0_ddot, offsets[None, :], ends[:, None])
-    k = np.arange(6)
-    x = np.einsum("etk,edk->edt", tp, coef)
-    xd = np.where(held, 0.0, np.einsum("etk,edk->edt", tp[..., :5], coef[..., 1:] * k[1:]))
-    xdd = np.einsum("etk,edk->edt", tp[..., :4], coef[..., 2:] * (k[2:] * (k[2:] - 1)))
-    xdd = np.where(held, 0.0, xdd)
-    d, d_dot, d_ddot = (v[which].transpose(1, 0, 2) for v in (x, xd, xdd))
-    return d, d_dot, d_ddot
-
-
-def _lateral_lines(start: NDArrayF64, offsets: NDArrayF64, basis: LateralBasis) -> NDArrayF64:
-    """:func:`lateral_profiles` of R lines at once (the same operations, bit for bit): lateral
-    starts ``start`` (R, 3) [d0, d0_dot, d0_ddot], end offsets (R, n_d), ``basis`` of the end
-    times. Returns (3, R, n_d, n_long, 31) [d, d_dot, d_ddot]."""
-    ends, which, tp, held = basis
-    d0, dd0, ddd0 = (start[:, i, None, None] for i in range(3))  # (R, 1, 1)
-    coef = quintic_coefficients(d0, dd0, ddd0, offsets[:, None, :], ends[None, :, None])
-    k = np.arange(6)  # coef: (R, n_ends, n_d, 6)
-    x = np.einsum("etk,redk->redt", tp, coef)
-    xd = np.where(held, 0.0, np.einsum("etk,redk->redt", tp[..., :5], coef[..., 1:] * k[1:]))
-    xdd = np.einsum("etk,redk->redt", tp[..., :4], coef[..., 2:] * (k[2:] * (k[2:] - 1)))
-    xdd = np.where(held, 0.0, xdd)
-    R, n_d, n_long = offsets.shape[0], offsets.shape[1], len(which)
-    out = np.empty((3, R, n_d, n_long, T_GRID.size))  # C-contiguous, as the kernel reads it
-    for i, v in enumerate((x, xd, xdd)):
-        out[i] = v[:, which].transpose(0, 2, 1, 3)
-    return out
-
-
-STOP_MIN_TRAVEL_M = 0.5  # m: a stop's lateral quintic in arc length spans at least this
-
-
-def _stops_in_arc_length(
-    lat_prof: NDArrayF64,
-    start: NDArrayF64,
-    offsets: NDArrayF64,
-    lon_prof: NDArrayF64,
-    v_end: NDArrayF64,
-) -> None:
-    """Replace, in place, the lateral profiles of the longitudinal profiles that end at
-    standstill (``v_end == 0``) by quintics in arc length (Werling et al.'s low-speed form):
-    ``d(u)``, ``u = s - s0`` from (d0, d0/ds, d2d0/ds2) to (offset, 0, 0) at the profile's
-    travel ``L`` (at least ``STOP_MIN_TRAVEL_M``), then in time
-    ``d' = d_u s'``, ``d'' = d_uu s'^2 + d_u s''``. In time, the lateral and the longitudinal
-    motion both end at the stop and the heading there is the ratio of their last
-    decelerations: stop samples across half a lane ended 0.3-0.5 rad off their line, and a
-    closed-loop ego braking into a queue mid-lane-change stood 0.23 rad across the lane line
-    until traffic from behind hit it (``grid`` seed 9 under lag). In arc length the path's
-    slope is 0 where it stops: the stop ends along its line (at the offset's heading).
-
-    Args:
-        lat_prof: (3, R, n_d, n_long, 31) [d, d_dot, d_ddot], modified.
-        start: (R, 6) [s0, s0_dot, s0_ddot, d0, d0_dot, d0_ddot] per line.
-        offsets: (R, n_d) end offsets, m.
-        lon_prof: (3, R, n_long, 31) [s, s_dot, s_ddot].
-        v_end: (n_long,) end speeds (0: ends at standstill).
-    """
-    stops = np.flatnonzero(v_end == 0.0)
-    if not len(stops):
-        return
-    s, s_d, s_dd = (lon_prof[i][:, stops] for i in range(3))  # (R, J, 31)
-    sd0 = np.maximum(start[:, 1], 0.5)[:, None, None]  # (R, 1, 1) m/s
-    p0 = np.clip(start[:, 4, None, None] / sd0, -1.0, 1.0)  # dd/ds, (R, 1, 1)
-    q0 = np.clip((start[:, 5, None, None] - p0 * start[:, 2, None, None]) / sd0**2, -1.0, 1.0)
-    u_all = s - start[:, 0, None, None]  # (R, J, 31) m travelled
-    L = np.maximum(u_all[..., -1:], STOP_MIN_TRAVEL_M)  # (R, J, 1)
-    u = np.clip(u_all, 0.0, L)
-    coef = quintic_coefficients(
-        start[:, 3, None, None], p0, q0, offsets[:, None, :], L
-    )  # (R, J, n_d, 6)
-    k = np.arange(6)
-    up = u[..., None] ** k  # (R, J, 31, 6)
-    d = np.einsum("rjtk,rjdk->rdjt", up, coef)
-    d_u = np.einsum("rjtk,rjdk->rdjt", up[..., :5], coef[..., 1:] * k[1:])
-    d_uu = np.einsum("rjtk,rjdk->rdjt", up[..., :4], coef[..., 2:] * (k[2:] * (k[2:] - 1)))
-    sd, sdd = s_d[:, None], s_dd[:, None]  # (R, 1, J, 31)
-    lat_prof[0][:, :, stops] = d
-    lat_prof[1][:, :, stops] = d_u * sd
-    lat_prof[2][:, :, stops] = d_uu * sd**2 + d_u * sdd
-
-
 def grid_sizes(num_samples: int, num_routes: int, cfg: LatticeConfig) -> tuple[int, int]:
     """(lateral offsets ``n_d``, end speeds per speed time ``per_time``) per reference line for a
     requested total. The lateral count is odd so that offset 0 (the line itself) is always
@@ -327,88 +147,6 @@ def grid_sizes(num_samples: int, num_routes: int, cfg: LatticeConfig) -> tuple[i
                 best = key
     assert best is not None
     return best[2], best[3]
-
-
-def frenet_start(
-    ref: ReferenceLine, speed: float, accel: float, yaw_rate: float
-) -> tuple[float, float, float, float, float, float]:
-    """The ego's state at the ego-frame origin (yaw 0) in the Frenet frame of ``ref``.
-
-    Returns:
-        s0, s0_dot, s0_ddot, d0, d0_dot, d0_ddot (m, m/s, m/s^2).
-    """
-    s0, d0 = ref.origin_frenet
-    _, _, th, kr = ref.origin_state
-    one = max(1.0 - kr * d0, 0.2)
-    dth = -th  # ego yaw is 0 in its own frame
-    s_dot = speed * math.cos(dth) / one
-    d_dot = speed * math.sin(dth)
-    # acceleration vector of the ego in the ego frame: (a, v * omega); project onto T_r, N_r
-    ax, ay = accel, speed * yaw_rate
-    a_t = ax * math.cos(th) + ay * math.sin(th)
-    a_n = -ax * math.sin(th) + ay * math.cos(th)
-    s_ddot = (a_t + 2 * kr * s_dot * d_dot) / one
-    d_ddot = a_n - kr * s_dot**2 * one
-    return s0, s_dot, s_ddot, d0, d_dot, d_ddot
-
-
-def frenet_to_cartesian(
-    ref: ReferenceLine,
-    s: NDArrayF64,
-    s_d: NDArrayF64,
-    s_dd: NDArrayF64,
-    d: NDArrayF64,
-    d_d: NDArrayF64,
-    d_dd: NDArrayF64,
-    yaw0: float = 0.0,
-) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64]:
-    """Cartesian states from Frenet states on ``ref`` (all inputs (n, m), SI units).
-
-    Uses P = r(s) + d n(s) with the reference curvature held constant locally:
-    dP/dt = s'(1 - k d) t + d' n and
-    d2P/dt2 = (s''(1 - k d) - 2 k s' d') t + (d'' + k s'^2 (1 - k d)) n.
-    Where the point stands still (v < 1 mm/s) the yaw of its last moving point is held (the
-    ego's current yaw ``yaw0`` when it has not moved yet): standing still does not turn a car.
-
-    Returns:
-        xy (n, m, 2), yaw (n, m), v (n, m), a (n, m) tangential, curvature (n, m).
-    """
-    x_r, y_r, th, kr = ref.interpolate(s)
-    return _cartesian(x_r, y_r, th, kr, s_d, s_dd, d, d_d, d_dd, yaw0)
-
-
-def _cartesian(
-    x_r: NDArrayF64,
-    y_r: NDArrayF64,
-    th: NDArrayF64,
-    kr: NDArrayF64,
-    s_d: NDArrayF64,
-    s_dd: NDArrayF64,
-    d: NDArrayF64,
-    d_d: NDArrayF64,
-    d_dd: NDArrayF64,
-    yaw0: float,
-) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64]:
-    """:func:`frenet_to_cartesian` given the reference state at the points' arc lengths
-    (x_r, y_r m, heading th rad, curvature kr 1/m); all arrays broadcast to one shape (..., m),
-    time last. Returns xy (..., m, 2), yaw, v, a, curvature (..., m)."""
-    shape = np.broadcast_shapes(th.shape, d.shape, s_d.shape, d_d.shape)
-    c, sn = np.cos(th), np.sin(th)
-    xy = np.stack(np.broadcast_arrays(x_r - d * sn, y_r + d * c), axis=-1)
-    one = 1.0 - kr * d
-    vt, vn = s_d * one, d_d
-    at = s_dd * one - 2 * kr * s_d * d_d
-    an = d_dd + kr * s_d**2 * one
-    v = np.broadcast_to(np.hypot(vt, vn), shape)
-    moving = v > 1e-3
-    yaw = np.where(moving, th + np.arctan2(vn, vt), yaw0)
-    cols = np.arange(yaw.shape[-1])
-    last = np.maximum.accumulate(np.where(moving, cols, 0), axis=-1)  # last moving step
-    yaw = np.take_along_axis(yaw, last, axis=-1)
-    safe_v = np.where(moving, v, 1.0)
-    a = np.where(moving, (vt * at + vn * an) / safe_v, at)
-    curv = np.where(moving, (vt * an - vn * at) / safe_v**3, 0.0)
-    return xy, yaw, v, a, curv
 
 
 def sample_lattice(
@@ -479,12 +217,6 @@ def sample_lattice(
     if len(parts) == 1:
         return parts[0]
     return _merge_lines(parts, [idx for idx, _ in groups], n_d * n_long)
-
-
-def heading_offset(ref: ReferenceLine) -> float:
-    """|angle| between the ego's heading (+x of the ego frame) and ``ref`` at the ego's
-    projection onto it, rad."""
-    return float(abs(wrap_angle(ref.origin_state[2])))
 
 
 def _merge_lines(parts: list[Lattice], lines: list[list[int]], per_line: int) -> Lattice:
@@ -570,11 +302,11 @@ def _frenet_lattice(
             offs[np.argmin(np.abs(offs - d0))] = d0
         offs_all[r] = offs
     # the profiles of all lines at once: the same operations as line by line, bit for bit
-    lat_prof = _lateral_lines(start[:, 3:], offs_all, lateral_basis(t_lat))  # (3, R, n_d, ...)
+    lat_prof = lateral_lines(start[:, 3:], offs_all, lateral_basis(t_lat))  # (3, R, n_d, ...)
     lon_prof = _longitudinal(
         start[:, 0, None], start[:, 1, None], start[:, 2, None], v_end, t_end, tp, held, run_on
     )  # (3, R, n_long, 31)
-    _stops_in_arc_length(lat_prof, start, offs_all, lon_prof, v_end)
+    stops_in_arc_length(lat_prof, start, offs_all, lon_prof, v_end)
     for r, ref in enumerate(refs):
         # the reference line is read once per longitudinal profile (s does not depend on i)
         ref_state[:, r] = ref.interpolate(lon_prof[0, r])  # (n_long, 31)
@@ -601,7 +333,7 @@ def _frenet_lattice(
     x_r, y_r, th, kr = (x[:, None] for x in ref_state)
     xy, yaw, v, a, curv = (
         x.reshape(count, m, *x.shape[4:])
-        for x in _cartesian(
+        for x in cartesian_states(
             x_r, y_r, th, kr, lon_prof[1][:, None], lon_prof[2][:, None], *lat_prof, 0.0
         )
     )
@@ -820,3 +552,29 @@ def trajectory_lattice(ctx: DrivingContext, future: NDArrayF64) -> Lattice:
         excess=np.zeros(1),
         grid=(1, 1),
     )
+
+
+__all__ = [
+    "HORIZON_S",
+    "STEPS",
+    "STOP_MIN_TRAVEL_M",
+    "T_GRID",
+    "LateralBasis",
+    "Lattice",
+    "LatticeConfig",
+    "cartesian_states",
+    "frenet_start",
+    "frenet_to_cartesian",
+    "grid_sizes",
+    "heading_offset",
+    "lateral_basis",
+    "lateral_lines",
+    "lateral_profiles",
+    "poly_eval",
+    "quartic_coefficients",
+    "quintic_coefficients",
+    "sample_lattice",
+    "stop_heading_ok",
+    "stops_in_arc_length",
+    "trajectory_lattice",
+]
