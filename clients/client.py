@@ -29,45 +29,41 @@ Example::
 from __future__ import annotations
 
 import asyncio
-import email.utils
 import random
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
-from datetime import UTC, datetime
 from typing import Any, Literal
 
 import httpx
-import msgpack
-import numpy as np
-import orjson
 
+from clients.encoding import (
+    DEFAULT_URL,
+    ENCODINGS,
+    MEDIA_TYPES,
+    PLAN_PATH,
+    build_document,
+    decode_body,
+    encode_body,
+    error_from_response,
+    parse_retry_after,
+)
 from clients.results import (
-    FieldError,
     PlanClientError,
     PlanConnectionError,
-    PlanError,
     PlanResponseError,
     PlanResult,
-    PlanTimeoutError,
     ReadyStatus,
-    error_for_status,
+)
+from clients.retry import (
+    RETRY_STATUSES,
+    Attempts,
+    RetryEvent,
+    RetryPolicy,
 )
 from riskmap.contract import ModelInfo, PlanRequest
 
-DEFAULT_URL = "http://127.0.0.1:8000"
-PLAN_PATH = "/v1/plan"
 Encoding = Literal["json", "msgpack"]
-ENCODINGS: tuple[str, ...] = ("json", "msgpack")
-MEDIA_TYPES: dict[str, str] = {"json": "application/json", "msgpack": "application/msgpack"}
-RETRY_STATUSES = frozenset({503})
-# transport failures worth another try; anything else (an unsupported URL scheme, a local
-# protocol error) is a bug of the caller and raised at once
-RETRYABLE_ERRORS: tuple[type[Exception], ...] = (
-    httpx.TimeoutException,
-    httpx.NetworkError,
-    httpx.RemoteProtocolError,
-)
+
 
 __all__ = [
     "DEFAULT_URL",
@@ -81,242 +77,6 @@ __all__ = [
     "encode_body",
     "parse_retry_after",
 ]
-
-
-# ---------------------------------------------------------------------------------------------
-# Encoding
-# ---------------------------------------------------------------------------------------------
-def _msgpack_default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    raise TypeError(f"cannot serialise {type(obj).__name__} to msgpack")
-
-
-def encode_body(doc: Any, encoding: str) -> bytes:
-    """The request body in ``encoding`` (numpy arrays and scalars become lists and numbers;
-    floats travel as float64 in both encodings)."""
-    if encoding == "json":
-        return orjson.dumps(doc, option=orjson.OPT_SERIALIZE_NUMPY)
-    if encoding == "msgpack":
-        return msgpack.packb(doc, use_bin_type=True, default=_msgpack_default)
-    raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
-
-
-def decode_body(content: bytes, content_type: str | None) -> Any:
-    """Decode a response body by its Content-Type (msgpack where it names msgpack, else JSON)."""
-    if "msgpack" in (content_type or "").lower():
-        return msgpack.unpackb(content, raw=False, strict_map_key=False)
-    return orjson.loads(content)
-
-
-def build_document(
-    request: Mapping[str, Any] | PlanRequest,
-    *,
-    return_: str | None = None,
-    num_samples: int | None = None,
-    output_frame: str | None = None,
-    deadline_ms: float | None = None,
-    request_id: str | None = None,
-) -> dict[str, Any]:
-    """The plan-v1 document to send: ``request`` (a dict, not modified, or a
-    :class:`~riskmap.contract.PlanRequest`) with the given ``options`` and ``request_id``
-    overriding its own. A dict is sent as it is otherwise (the service validates it, so a bad
-    document comes back as a 422 with the location of every bad field)."""
-    if isinstance(request, PlanRequest):
-        doc = request.model_dump(mode="json", by_alias=True, exclude_none=True)
-    elif isinstance(request, Mapping):
-        doc = dict(request)
-    else:
-        raise TypeError(f"request must be a dict or a PlanRequest, got {type(request).__name__}")
-    overrides = {
-        "return": return_,
-        "num_samples": num_samples,
-        "output_frame": output_frame,
-        "deadline_ms": deadline_ms,
-    }
-    overrides = {k: v for k, v in overrides.items() if v is not None}
-    if overrides:
-        options = doc.get("options") or {}
-        if not isinstance(options, Mapping):
-            raise TypeError(f"request options must be an object, got {type(options).__name__}")
-        doc["options"] = {**options, **overrides}
-    if request_id is not None:
-        doc["request_id"] = request_id
-    return doc
-
-
-def parse_retry_after(value: str | None, now: datetime | None = None) -> float | None:
-    """Seconds from a ``Retry-After`` header: delta-seconds or an HTTP date (None if absent or
-    unreadable; a date in the past gives 0)."""
-    if value is None:
-        return None
-    value = value.strip()
-    try:
-        return max(0.0, float(value))
-    except ValueError:
-        pass
-    try:
-        when = email.utils.parsedate_to_datetime(value)
-    except (TypeError, ValueError):
-        return None
-    if when.tzinfo is None:
-        when = when.replace(tzinfo=UTC)
-    return max(0.0, (when - (now or datetime.now(UTC))).total_seconds())
-
-
-def _error_from_response(resp: httpx.Response, attempts: int, request_id: str | None) -> PlanError:
-    """The typed error of a 4xx/5xx answer, with the contract's body where it has one."""
-    try:
-        body = decode_body(resp.content, resp.headers.get("content-type"))
-    except Exception:
-        body = None
-    if isinstance(body, Mapping) and "detail" in body:
-        detail = str(body["detail"])
-        errors = [
-            FieldError(tuple(e.get("loc") or ()), str(e.get("msg", "")), str(e.get("type", "")))
-            for e in body.get("errors") or []
-            if isinstance(e, Mapping)
-        ]
-        doc = dict(body)
-    else:
-        detail = resp.text[:500].strip() or resp.reason_phrase or f"HTTP {resp.status_code}"
-        errors, doc = [], {"detail": detail, "errors": []}
-    cls = error_for_status(resp.status_code)
-    return cls(
-        resp.status_code,
-        detail,
-        errors,
-        retry_after=parse_retry_after(resp.headers.get("retry-after")),
-        headers=dict(resp.headers),
-        body=doc,
-        attempts=attempts,
-        request_id=request_id,
-    )
-
-
-# ---------------------------------------------------------------------------------------------
-# Retries
-# ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class RetryPolicy:
-    """How a call retries (see the module docstring).
-
-    Attributes:
-        retries: retries after the first attempt (0: none); a call makes at most
-            ``retries + 1`` attempts.
-        backoff: s, the first back-off (doubling with every retry).
-        backoff_max: s, the largest exponential back-off.
-        retry_after_cap: s, the most a ``Retry-After`` header is honoured for.
-    """
-
-    retries: int = 3
-    backoff: float = 0.05
-    backoff_max: float = 2.0
-    retry_after_cap: float = 5.0
-
-    def __post_init__(self) -> None:
-        if self.retries < 0 or self.backoff < 0 or self.backoff_max < 0:
-            raise ValueError("retries, backoff and backoff_max must be >= 0")
-        if self.retry_after_cap < 0:
-            raise ValueError("retry_after_cap must be >= 0")
-
-    def delay(self, retry: int, retry_after: float | None, rng: random.Random) -> float:
-        """Seconds to wait before retry number ``retry`` (0-based)."""
-        expo = min(self.backoff_max, self.backoff * 2.0**retry) * rng.uniform(0.5, 1.0)
-        if retry_after is None:
-            return expo
-        return max(expo, min(retry_after, self.retry_after_cap) + rng.uniform(0.0, self.backoff))
-
-
-@dataclass(frozen=True)
-class RetryEvent:
-    """Passed to ``on_retry`` before each back-off wait.
-
-    Attributes:
-        attempt: the attempt that failed (1-based).
-        delay_s: the wait before the next attempt, s.
-        reason: ``"503"`` or the transport error's class name (``ConnectError``, ``ReadTimeout``).
-        status: the HTTP status (503) or None for a transport failure.
-        retry_after: the ``Retry-After`` seconds of a 503 (None where absent).
-        method, path: the call.
-    """
-
-    attempt: int
-    delay_s: float
-    reason: str
-    status: int | None
-    retry_after: float | None
-    method: str
-    path: str
-
-
-class _Attempts:
-    """The retry bookkeeping of one call, shared by the sync and async loops."""
-
-    def __init__(
-        self,
-        policy: RetryPolicy,
-        rng: random.Random,
-        on_retry: Callable[[RetryEvent], None] | None,
-        method: str,
-        path: str,
-        request_id: str | None,
-        retry_statuses: frozenset[int],
-    ) -> None:
-        self.policy = policy
-        self.rng = rng
-        self.on_retry = on_retry
-        self.method = method
-        self.path = path
-        self.request_id = request_id
-        self.retry_statuses = retry_statuses
-        self.attempts = 0
-        self.t_call = time.perf_counter()
-        self.t_attempt = self.t_call
-
-    def start(self) -> None:
-        self.attempts += 1
-        self.t_attempt = time.perf_counter()
-
-    def _retry(self, reason: str, status: int | None, retry_after: float | None) -> float:
-        delay = self.policy.delay(self.attempts - 1, retry_after, self.rng)
-        if self.on_retry is not None:
-            self.on_retry(
-                RetryEvent(
-                    self.attempts, delay, reason, status, retry_after, self.method, self.path
-                )
-            )
-        return delay
-
-    def failed(self, exc: Exception) -> float:
-        """A transport failure: the wait before retrying, or raise the typed error."""
-        retryable = isinstance(exc, RETRYABLE_ERRORS)
-        if not retryable or self.attempts > self.policy.retries:
-            cls = (
-                PlanTimeoutError if isinstance(exc, httpx.TimeoutException) else PlanConnectionError
-            )
-            what = f"{self.method} {self.path}"
-            tries = f" after {self.attempts} attempts" if self.attempts > 1 else ""
-            raise cls(
-                f"{what} failed{tries}: {type(exc).__name__}: {exc}",
-                attempts=self.attempts,
-                request_id=self.request_id,
-            ) from exc
-        return self._retry(type(exc).__name__, None, None)
-
-    def answered(self, resp: httpx.Response) -> float | None:
-        """An answer: None to return it, or the wait before retrying it (a 503)."""
-        if resp.status_code in self.retry_statuses and self.attempts <= self.policy.retries:
-            ra = parse_retry_after(resp.headers.get("retry-after"))
-            return self._retry(str(resp.status_code), resp.status_code, ra)
-        return None
-
-    def ms(self) -> tuple[float, float]:
-        """(latency of the last attempt, elapsed since the call began), ms."""
-        now = time.perf_counter()
-        return (now - self.t_attempt) * 1e3, (now - self.t_call) * 1e3
 
 
 # ---------------------------------------------------------------------------------------------
@@ -374,8 +134,8 @@ class _Base:
         retries: int | None,
         request_id: str | None = None,
         retry_statuses: frozenset[int] = RETRY_STATUSES,
-    ) -> _Attempts:
-        return _Attempts(
+    ) -> Attempts:
+        return Attempts(
             self._policy(retries),
             self._rng,
             self.on_retry,
@@ -386,10 +146,10 @@ class _Base:
         )
 
     @staticmethod
-    def _plan_result(resp: httpx.Response, state: _Attempts) -> PlanResult:
+    def _plan_result(resp: httpx.Response, state: Attempts) -> PlanResult:
         latency_ms, elapsed_ms = state.ms()
         if resp.status_code != 200:
-            raise _error_from_response(resp, state.attempts, state.request_id)
+            raise error_from_response(resp, state.attempts, state.request_id)
         ct = resp.headers.get("content-type", "")
         try:
             doc = decode_body(resp.content, ct)
@@ -413,9 +173,9 @@ class _Base:
             raise
 
     @staticmethod
-    def _json(resp: httpx.Response, state: _Attempts) -> dict[str, Any]:
+    def _json(resp: httpx.Response, state: Attempts) -> dict[str, Any]:
         if resp.status_code != 200:
-            raise _error_from_response(resp, state.attempts, None)
+            raise error_from_response(resp, state.attempts, None)
         try:
             doc = decode_body(resp.content, resp.headers.get("content-type"))
         except Exception as exc:
@@ -425,9 +185,9 @@ class _Base:
         return doc
 
     @staticmethod
-    def _ready(resp: httpx.Response, state: _Attempts) -> ReadyStatus:
+    def _ready(resp: httpx.Response, state: Attempts) -> ReadyStatus:
         if resp.status_code not in (200, 503):
-            raise _error_from_response(resp, state.attempts, None)
+            raise error_from_response(resp, state.attempts, None)
         try:
             doc = resp.json()
         except ValueError:
@@ -512,7 +272,7 @@ class PlanClient(_Base):
 
     def _send(
         self,
-        state: _Attempts,
+        state: Attempts,
         content: bytes | None = None,
         headers: dict[str, str] | None = None,
         timeout: float | httpx.Timeout | Literal["default"] | None = "default",
@@ -670,7 +430,7 @@ class AsyncPlanClient(_Base):
 
     async def _send(
         self,
-        state: _Attempts,
+        state: Attempts,
         content: bytes | None = None,
         headers: dict[str, str] | None = None,
         timeout: float | httpx.Timeout | Literal["default"] | None = "default",

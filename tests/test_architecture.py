@@ -1,6 +1,7 @@
 """The arrows between the packages point one way (read from the source, imports anywhere in a
 module, lazy ones included): the core imports none of the packages above it, the service no
-torch, and the service's modules import each other without a cycle."""
+torch, the modules of each package import each other without a cycle, and no module is so long
+that it does several jobs (issue #15: at most 600 lines)."""
 
 from __future__ import annotations
 
@@ -54,8 +55,9 @@ def test_packages_import_nothing_above_them(package: str, forbidden: set[str]) -
     assert not {m: b for m, b in bad.items() if b}
 
 
-def test_the_service_modules_have_no_import_cycle() -> None:
-    graph = imports("service")
+@pytest.mark.parametrize("package", ["riskmap", "service", "clients", "model_export"])
+def test_the_modules_of_a_package_have_no_import_cycle(package: str) -> None:
+    graph = imports(package)
     modules = set(graph)
     edges = {m: {d for d in deps if d in modules and d != m} for m, deps in graph.items()}
     # a package's __init__ re-exporting its own modules is not a cycle through them
@@ -79,3 +81,16 @@ def test_the_service_modules_have_no_import_cycle() -> None:
     for m in sorted(edges):
         if m not in state:
             assert (cycle := visit(m)) is None, " -> ".join(cycle)
+
+
+MAX_MODULE_LINES = 600
+
+
+@pytest.mark.parametrize("package", ["riskmap", "service", "clients", "model_export"])
+def test_no_module_is_over_600_lines(package: str) -> None:
+    long = {
+        str(p.relative_to(ROOT)): n
+        for p in sorted((ROOT / package).rglob("*.py"))
+        if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_MODULE_LINES
+    }
+    assert not long, f"split these by job: {long}"

@@ -19,15 +19,11 @@ from model_export.chauffeurnet import (
     ChauffeurNetTrainConfig,
     RasterSpec,
     chauffeurnet_config_from_dict,
-    densify,
     fit,
-    pack,
-    pixel_centre,
-    pixel_of,
-    rasterize,
     split_rasters,
     unpack,
 )
+from model_export.raster import densify, pack, pixel_centre, pixel_of, rasterize
 from riskmap.context import DrivingContext
 
 SPEC = RasterSpec()
@@ -241,8 +237,8 @@ def test_a_few_epochs_on_a_tiny_batch_lower_the_loss() -> None:
 def _cost_split(root: Path, out: Path, split: str, n: int) -> dict[str, np.ndarray]:
     """A stand-in cost-data split of the tiny dataset's windows (what the planner evaluation and
     ChauffeurNet read: index, state, demo, routes, no agents in the truth)."""
-    from model_export.chauffeurnet import contexts_of
     from model_export.cost_data import select_windows
+    from model_export.raster import contexts_of
     from riskmap.dataset import DatasetReader
     from riskmap.geometry.polyline import resample_polyline
     from riskmap.model_io import risk_head_state
