@@ -338,27 +338,16 @@ def plan_request(
     )
 
 
-__all__ = [
-    "DT",
-    "HORIZON_S",
-    "P_COL_MAX",
-    "PlanResult",
-    "build_response",
-    "hard_constraints",
-    "plan",
-    "plan_request",
-    "plan_trajectory",
-    "stopping_decel",
-    "stopping_trajectory",
-]
 
 
 __all__ = [
     "CURVE_MIN_SPEED",
     "CURVE_PREVIEW_DECEL",
+    "DT",
     "EMERGENCY_DECEL",
     "FALLBACK_DECEL",
     "HANDSET_MODEL",
+    "HORIZON_S",
     "LANE_CHANGE_STOP_M",
     "LAZY_FIRST_BATCH",
     "LAZY_GROWTH",
