@@ -80,7 +80,7 @@ def compiled() -> ModuleType | None:
 
 def simd() -> bool:
     """Whether the compiled kernels take their AVX2 path."""
-    return _state["backend"] == "c-avx2"
+    return bool(_state["backend"] == "c-avx2")
 
 
 def status() -> dict[str, Any]:

@@ -15,7 +15,7 @@ gap and is masked, never invented.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -47,7 +47,7 @@ DEGENERATE_OBSTACLE_M = 0.1  # a static obstacle of < 3 distinct points: this fa
 def _inflate(points: NDArrayF64, r: float) -> NDArrayF64:
     """(P, 2) points -> (4P, 2): each moved by ``r`` along +x, -x, +y, -y (same frame, m)."""
     offsets = np.array([[r, 0.0], [-r, 0.0], [0.0, r], [0.0, -r]])
-    return (points[:, None, :] + offsets[None]).reshape(-1, 2)
+    return cast(NDArrayF64, (points[:, None, :] + offsets[None]).reshape(-1, 2))
 
 
 @dataclass(frozen=True)
@@ -194,7 +194,7 @@ class DrivingContext:
         """(N,) index of each agent's last valid history step (the last step, 15, where it has
         none: its states there are zeros and ``agent_mask.any(axis=1)`` is False)."""
         mask = self.agent_mask
-        return mask.shape[1] - 1 - np.argmax(mask[:, ::-1], axis=1)
+        return cast(NDArrayInt, mask.shape[1] - 1 - np.argmax(mask[:, ::-1], axis=1))
 
     @property
     def agent_current(self) -> NDArrayF64:

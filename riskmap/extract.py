@@ -30,7 +30,7 @@ vehicle/bus lane at all (e.g. the Lyft sample, shipped without its semantic map)
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -167,7 +167,7 @@ def _rows(scene: Scene, n: int, frames: NDArrayInt, k: int) -> list[list[float]]
     """Plan-v1 rows [t, x, y, yaw, vx, vy] of track n at its valid frames among ``frames``."""
     f = frames[scene.tracks.valid[n, frames]]
     t = np.round(scene.timestamps[f] - scene.timestamps[k], 6)
-    return np.column_stack([t, scene.tracks.states[n, f]]).tolist()
+    return cast(list[list[float]], np.column_stack([t, scene.tracks.states[n, f]]).tolist())
 
 
 def extract_request(
@@ -241,7 +241,7 @@ def extract_request(
         route_doc.append(item)
 
     m = scene.map
-    lane_dist = (
+    lane_dist: NDArrayF64 | list[float] = (
         nearest_on_polylines(ego_xy, [ln.centerline for ln in m.lanes])[0] if m.lanes else []
     )
     return {
@@ -318,7 +318,9 @@ def extract_truth(scene: Scene, k: int, horizon: int = 30) -> FrameTruth:
     inside = steps < K
     f = np.minimum(steps, K - 1)
     valid = tr.valid[:, f] & inside
-    t = np.where(inside, scene.timestamps[f] - scene.timestamps[k], (steps - k) * scene.dt)
+    t: NDArrayF64 = np.where(
+        inside, scene.timestamps[f] - scene.timestamps[k], (steps - k) * scene.dt
+    )
     states = np.where(valid[..., None], tr.states[:, f], 0.0)
     e = tr.ego_index
     others = np.flatnonzero(valid.any(axis=1) & (np.arange(tr.num_tracks) != e))
@@ -352,7 +354,7 @@ def window_frames(valid: NDArrayBool, history: int, horizon: int, stride: int = 
     c = np.concatenate([[0], np.cumsum(ok)])
     ks = np.arange(before, K - after)
     ks = ks[c[ks + after + 1] - c[ks - before] == before + after + 1]
-    return ks[ks % stride == 0].tolist()
+    return cast(list[int], ks[ks % stride == 0].tolist())
 
 
 def frames_with_history(scene: Scene, history: int = 16, horizon: int | None = 30) -> list[int]:

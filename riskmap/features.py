@@ -24,10 +24,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from riskmap.context import DrivingContext
 from riskmap.geometry.polyline import resample_polylines
-from riskmap.types import NDArrayF64
+from riskmap.types import NDArrayBool, NDArrayF64
 
 MAP_TYPES: tuple[str, ...] = ("route", "lane", "crosswalk", "stop_line", "obstacle")
 POSITION_SCALE = 50.0  # m
@@ -45,7 +46,7 @@ class FeatureSpec:
     history: int = 16
 
 
-def _state_features(states: NDArrayF64, mask: NDArrayF64) -> NDArrayF64:
+def _state_features(states: NDArrayF64, mask: NDArrayBool) -> NDArrayF64:
     """(..., 16, 5) [x, y, yaw, vx, vy] -> (..., 16, 6) [x, y, cos, sin, vx, vy], 0 where masked."""
     out = np.stack(
         (
@@ -61,7 +62,7 @@ def _state_features(states: NDArrayF64, mask: NDArrayF64) -> NDArrayF64:
     return np.where(mask[..., None], out, 0.0)
 
 
-def agent_order(ctx: DrivingContext) -> NDArrayF64:
+def agent_order(ctx: DrivingContext) -> npt.NDArray[np.intp]:
     """Indices (N,) of the context's agents, nearest to the ego first (last valid position)."""
     if ctx.num_agents == 0:
         return np.zeros(0, dtype=np.int64)

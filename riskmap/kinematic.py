@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -226,7 +226,7 @@ def reported_states(
     if est.position_noise > 0.0:
         xy = xy + rng.normal(0.0, est.position_noise, xy.shape)
     out = np.column_stack((t_rel, xy, yaw, vel))
-    return out.tolist()
+    return cast(list[list[float]], out.tolist())
 
 
 PlanFn = Callable[[dict[str, Any]], dict[str, Any]]

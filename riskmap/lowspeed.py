@@ -26,6 +26,8 @@ route line merged over 10 m at ~50 degrees, into a queue it then stood across (c
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from riskmap.geometry.polyline import ReferenceLine
@@ -114,7 +116,7 @@ def _driven_peak(curvature: NDArrayF64, arc: NDArrayF64, travel: NDArrayF64 | No
     driven = np.ones(arc.shape, dtype=bool)
     if travel is not None:
         driven[:, 1:] = arc[:, :-1] < travel[:, None]
-    return np.where(driven, np.abs(curvature), 0.0).max(axis=1)
+    return cast(NDArrayF64, np.where(driven, np.abs(curvature), 0.0).max(axis=1))
 
 
 def _hermite(

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import cast
 
 import numpy as np
 import numpy.typing as npt
@@ -69,7 +70,7 @@ def ade(
     _check_xy("true_xy", q)
     d = np.linalg.norm(p - q, axis=-1)  # (..., T)
     if mask is None:
-        return d.mean(axis=-1)
+        return cast(NDArrayF64, d.mean(axis=-1))
     m = np.broadcast_to(np.asarray(mask, dtype=bool), d.shape)
     n = m.sum(axis=-1)
     s = np.where(m, d, 0.0).sum(axis=-1)
@@ -85,7 +86,7 @@ def fde(pred_xy: npt.ArrayLike, true_xy: npt.ArrayLike) -> NDArrayF64:
     p, q = _f64(pred_xy), _f64(true_xy)
     _check_xy("pred_xy", p)
     _check_xy("true_xy", q)
-    return np.linalg.norm(p[..., -1, :] - q[..., -1, :], axis=-1)
+    return cast(NDArrayF64, np.linalg.norm(p[..., -1, :] - q[..., -1, :], axis=-1))
 
 
 def fde_lat_lon(
@@ -135,12 +136,12 @@ def boxes_overlap(a: npt.ArrayLike, b: npt.ArrayLike) -> NDArrayBool:
     axes = np.stack([ua, va, ub, vb], axis=-2)  # (..., 4, 2)
 
     def radius(box: NDArrayF64, u: NDArrayF64, v: NDArrayF64) -> NDArrayF64:
-        pu = np.abs(np.einsum("...kj,...j->...k", axes, u))
-        pv = np.abs(np.einsum("...kj,...j->...k", axes, v))
+        pu: NDArrayF64 = np.abs(np.einsum("...kj,...j->...k", axes, u))
+        pv: NDArrayF64 = np.abs(np.einsum("...kj,...j->...k", axes, v))
         return 0.5 * box[..., 3, None] * pu + 0.5 * box[..., 4, None] * pv  # (..., 4)
 
     dist = np.abs(np.einsum("...kj,...j->...k", axes, B[..., :2] - A[..., :2]))
-    return np.all(dist < radius(A, ua, va) + radius(B, ub, vb), axis=-1)
+    return cast(NDArrayBool, np.all(dist < radius(A, ua, va) + radius(B, ub, vb), axis=-1))
 
 
 def _horizon_steps(horizon_s: float, T: int, dt: float) -> int:
@@ -247,7 +248,7 @@ def distance_to_polylines(
     t = np.clip(np.sum(rel * d[:, None], axis=-1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
     diff = rel - t[..., None] * d[:, None]
     d2 = np.where(seg_ok[:, None], np.sum(diff * diff, axis=-1), np.inf)
-    return np.sqrt(d2.min(axis=(-2, -1), initial=np.inf))
+    return cast(NDArrayF64, np.sqrt(d2.min(axis=(-2, -1), initial=np.inf)))
 
 
 def off_route(
@@ -264,7 +265,7 @@ def off_route(
     (see :func:`distance_to_polylines`); a sample with no valid route is off-route.
     """
     dist = distance_to_polylines(traj_xy, route_polylines, route_mask)  # (B, T)
-    return np.any(dist > threshold_m, axis=-1)
+    return cast(NDArrayBool, np.any(dist > threshold_m, axis=-1))
 
 
 # --------------------------------------------------------------------------- comfort
@@ -279,7 +280,7 @@ def mean_abs_jerk(accel: npt.ArrayLike, dt: float = 0.1) -> NDArrayF64:
     a = _f64(accel)
     if a.ndim < 1 or a.shape[-1] < 2:
         raise ValueError(f"accel must have shape (..., T) with T >= 2, got {a.shape}")
-    return np.abs(np.diff(a, axis=-1) / dt).mean(axis=-1)
+    return cast(NDArrayF64, np.abs(np.diff(a, axis=-1) / dt).mean(axis=-1))
 
 
 def jerk_from_positions(xy: npt.ArrayLike, dt: float = 0.1) -> NDArrayF64:
@@ -290,7 +291,7 @@ def jerk_from_positions(xy: npt.ArrayLike, dt: float = 0.1) -> NDArrayF64:
     """
     p = _f64(xy)
     _check_xy("xy", p)
-    return np.linalg.norm(np.diff(p, n=3, axis=-2), axis=-1) / dt**3
+    return cast(NDArrayF64, np.linalg.norm(np.diff(p, n=3, axis=-2), axis=-1) / dt**3)
 
 
 # --------------------------------------------------------------------------- summary

@@ -14,7 +14,7 @@ same way.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -23,6 +23,7 @@ from riskmap.cost import CostParams
 from riskmap.features import FeatureSpec, featurize
 from riskmap.prediction import Prediction, constant_velocity
 from riskmap.situation import HEAD_STATE_FEATURES, head_state
+from riskmap.types import NDArrayBool
 
 PREDICTOR_FORMAT = "riskmap-predictor-v1"
 
@@ -126,7 +127,8 @@ def prediction_from_outputs(
     idx = agent_index[rows]
     if idx.size and (idx.max() >= n or len(np.unique(idx)) != idx.size):
         raise ValueError("agent_index must name distinct agents of the context")
-    observed = ctx.agent_mask.any(axis=1)[idx]  # never-observed agents keep the far-away CV
+    # never-observed agents keep the far-away CV
+    observed = cast(NDArrayBool, ctx.agent_mask.any(axis=1))[idx]
     rows, idx = rows[observed], idx[observed]
     out.mu[idx] = mu[0, rows]
     out.sigma[idx] = np.asarray(outputs["sigma"], dtype=np.float64)[0, rows]

@@ -8,7 +8,7 @@ correlation rho, plus mode probabilities. All positions are in the ego frame at 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -58,11 +58,11 @@ class Prediction:
 
     @property
     def num_agents(self) -> int:
-        return self.mu.shape[0]
+        return int(self.mu.shape[0])
 
     @property
     def num_modes(self) -> int:
-        return self.mu.shape[1]
+        return int(self.mu.shape[1])
 
     @classmethod
     def from_array(cls, params: NDArrayF64, logits_or_probs: NDArrayF64) -> Prediction:
@@ -136,7 +136,10 @@ def constant_velocity(ctx: DrivingContext, cfg: ConstantVelocityConfig | None = 
         Prediction with M = 1 (N, 1, 30, ...).
     """
     return constant_velocity_from_states(
-        ctx.agent_current, HISTORY_T[ctx.agent_last_index], ctx.agent_mask.any(axis=1), cfg
+        ctx.agent_current,
+        HISTORY_T[ctx.agent_last_index],
+        cast(NDArrayBool, ctx.agent_mask.any(axis=1)),
+        cfg,
     )
 
 

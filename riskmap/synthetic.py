@@ -7,18 +7,32 @@ coordinates.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Required, TypedDict, cast
 
 import numpy as np
 
 LANE_WIDTH = 3.5
 
 
+class SyntheticAgent(TypedDict, total=False):
+    """An agent of :func:`straight_road`: road frame, at t = 0 (m, m/s, rad); x and y required."""
+
+    id: str
+    type: str
+    x: Required[float]
+    y: Required[float]
+    vx: float
+    vy: float
+    yaw: float
+    length: float
+    width: float
+
+
 def _to_map(pts: np.ndarray, origin: tuple[float, float], heading: float) -> list[list[float]]:
     c, s = np.cos(heading), np.sin(heading)
     x = origin[0] + c * pts[..., 0] - s * pts[..., 1]
     y = origin[1] + s * pts[..., 0] + c * pts[..., 1]
-    return np.stack((x, y), axis=-1).tolist()
+    return cast(list[list[float]], np.stack((x, y), axis=-1).tolist())
 
 
 def _rows(
@@ -50,7 +64,7 @@ def straight_road(
     ego_speed: float = 10.0,
     speed_limit: float = 13.9,
     length: float = 200.0,
-    agents: list[dict[str, float]] | None = None,
+    agents: list[SyntheticAgent] | None = None,
     obstacles: list[tuple[float, float, float, float]] | None = None,
     lights: list[tuple[float, str]] | None = None,
     origin: tuple[float, float] = (0.0, 0.0),
@@ -145,9 +159,9 @@ def straight_road(
 
 def random_traffic(
     rng: np.random.Generator, n: int, lanes: int = 3, spread: float = 60.0
-) -> list[dict[str, float]]:
+) -> list[SyntheticAgent]:
     """``n`` vehicles on the lanes of :func:`straight_road`, x in [-spread/2, spread], moving +x."""
-    out = []
+    out: list[SyntheticAgent] = []
     for k in range(n):
         lane = int(rng.integers(0, lanes))
         out.append(

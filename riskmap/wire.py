@@ -290,7 +290,9 @@ def _adapter(info: FieldInfo, *, items: bool = False) -> TypeAdapter[Any]:
     key = id(info) * 2 + items
     if key not in _ADAPTERS:
         tp = list[Any] if items else info.annotation
-        _ADAPTERS[key] = TypeAdapter(Annotated[tp, *info.metadata])
+        # built at run time from the field's metadata, so not a static type form
+        form: Any = Annotated[tp, *info.metadata]
+        _ADAPTERS[key] = TypeAdapter(form)
     return _ADAPTERS[key]
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -138,7 +138,7 @@ def sumo_split(seed: int) -> str:
 
 
 def _to_f16(a: np.ndarray) -> np.ndarray:
-    return np.clip(a, -F16_MAX, F16_MAX).astype(np.float16)
+    return cast(np.ndarray, np.clip(a, -F16_MAX, F16_MAX).astype(np.float16))
 
 
 def store_features(features: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

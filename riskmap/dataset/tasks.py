@@ -81,7 +81,7 @@ def run_task(task: Task) -> TaskResult:
     t0 = time.perf_counter()
     base = _load_scene(task.scene)
     retarget = task.retarget or set_ego
-    items: list[dict[str, np.ndarray]] = []
+    items: list[dict[str, np.ndarray | np.generic]] = []
     lines: list[bytes] = []
     block_windows: list[int] = []
     skipped: list[str] = []

@@ -243,7 +243,7 @@ def truth_from_json(doc: dict[str, Any], horizon: int) -> FrameTruth:
 class Window:
     """One featurised window: ``arrays`` (per-window, storage dtypes), and its request record."""
 
-    arrays: dict[str, np.ndarray]
+    arrays: dict[str, np.ndarray | np.generic]  # arrays and the per-window numpy scalars
     record: dict[str, Any]
 
 
@@ -269,7 +269,7 @@ def make_window(
     src = scene if index is None else crop_scene(scene, k, cfg.radius, index)
     doc = extract_request(src, k, radius=cfg.radius, history=H)
     ctx = DrivingContext.from_request(doc)
-    arrays = store_features(featurize(ctx, cfg.spec))
+    arrays: dict[str, np.ndarray | np.generic] = dict(store_features(featurize(ctx, cfg.spec)))
     truth = extract_truth(scene, k, horizon=F)
     pose = ctx.pose
 

@@ -7,6 +7,8 @@ to vertex 0 and padded vertices form zero-length edges that change nothing.
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from riskmap.types import NDArrayBool, NDArrayF64
@@ -73,7 +75,7 @@ def signed_distance(points: NDArrayF64, polygons: NDArrayF64) -> NDArrayF64:
     with np.errstate(divide="ignore", invalid="ignore"):
         x_cross = ax + (py - ay) * abx / np.where(aby == 0, 1.0, aby)
     inside = np.sum(straddle & (x_cross > px), axis=1) % 2 == 1
-    return np.where(inside, -dist, dist)
+    return cast(NDArrayF64, np.where(inside, -dist, dist))
 
 
 def box_corners(

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -74,7 +75,7 @@ def join_polylines(lines: list[NDArrayF64]) -> NDArrayF64:
     """Join polylines end to start into one (P, 2), dropping repeated joint points (< 1 cm)."""
     out = np.concatenate(lines)
     keep = np.concatenate([[True], np.linalg.norm(np.diff(out, axis=0), axis=1) > 0.01])
-    return out[keep]
+    return cast(NDArrayF64, out[keep])
 
 
 def nearest_on_polylines(xy: NDArrayF64, lines: list[NDArrayF64]) -> tuple[NDArrayF64, NDArrayF64]:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pyarrow as pa
@@ -134,7 +134,9 @@ def parse_map(doc: dict[str, Any], where: str) -> SceneMap:
         lanes = [
             Lane(
                 id=str(seg["id"]),
-                centerline=[(p["x"], p["y"]) for p in seg["centerline"]],
+                centerline=np.array(
+                    [(p["x"], p["y"]) for p in seg["centerline"]], dtype=np.float64
+                ),
                 successors=[str(s) for s in seg.get("successors") or []],
                 left_id=None
                 if seg.get("left_neighbor_id") is None
@@ -167,7 +169,7 @@ def _box(center: NDArrayF64, yaw: float, length: float, width: float) -> NDArray
     """(4, 2) corners of a box centred at ``center`` (2,) with heading ``yaw`` rad, CCW order."""
     c, s = np.cos(yaw), np.sin(yaw)
     local = 0.5 * np.array([[length, width], [-length, width], [-length, -width], [length, -width]])
-    return center + local @ np.array([[c, s], [-s, c]])
+    return cast(NDArrayF64, center + local @ np.array([[c, s], [-s, c]]))
 
 
 def read_av2_scenario(folder: Path) -> Scene:
@@ -256,7 +258,7 @@ def read_av2_scenario(folder: Path) -> Scene:
         return Scene(
             scene_id=scene_id,
             source="av2-motion",
-            timestamps=np.arange(K) * DT,
+            timestamps=cast(NDArrayF64, np.arange(K) * DT),
             tracks=tracks,
             map=scene_map,
             dt=DT,

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pyarrow as pa
@@ -361,7 +361,7 @@ def read_av2_sensor_log(folder: Path) -> Scene:
         + [AGENT_TYPES.index("vehicle")],
         dtype=np.int64,
     )
-    keep = valid.any(axis=1)
+    keep = cast(NDArrayBool, valid.any(axis=1))
     all_ids = [*dyn_ids, EGO_TRACK_ID]
     tracks = Tracks.kept(all_ids, states, valid, sizes, types, keep, EGO_TRACK_ID)
     city = map_path.stem.split("____")[-1].split("_city_")[0] if "____" in map_path.stem else None

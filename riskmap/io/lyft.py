@@ -34,7 +34,7 @@ What this reader does with each part:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import zarr
@@ -313,4 +313,4 @@ def _active_faces(arr: zarr.Array, path: Path, frames: np.ndarray, K: int) -> li
     )
     status = np.asarray(_read(arr, path, l0, l1)["traffic_light_face_status"], dtype=np.float64)
     active = np.concatenate([[0], np.cumsum(status[:, 0] > 0.5)])
-    return (active[lint[:, 1] - l0] - active[lint[:, 0] - l0]).tolist()
+    return cast(list[int], (active[lint[:, 1] - l0] - active[lint[:, 0] - l0]).tolist())

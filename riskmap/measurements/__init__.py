@@ -25,6 +25,7 @@ For S lattice samples and T = 30 steps:
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
@@ -118,12 +119,10 @@ class Measurements:
 
     def take(self, rows: NDArrayInt) -> Measurements:
         """The measurements of samples ``rows`` (R,) only (every per-sample array indexed)."""
-        return Measurements(
-            **{
-                f.name: None if (v := getattr(self, f.name)) is None else v[rows]
-                for f in fields(self)
-            }
-        )
+        taken: dict[str, Any] = {
+            f.name: None if (v := getattr(self, f.name)) is None else v[rows] for f in fields(self)
+        }
+        return Measurements(**taken)
 
 
 # --------------------------------------------------------------------------------------------

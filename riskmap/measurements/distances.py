@@ -182,7 +182,7 @@ def emergency_stop_distance(speed: float, accel: float) -> float:
     disc = a * a + 2 * j * v
     t_stop = (a + np.sqrt(disc)) / j  # the positive root of v + a t - j t^2 / 2 = 0
     if t_stop <= ramp:
-        return d + v * t_stop + 0.5 * a * t_stop**2 - j * t_stop**3 / 6
+        return float(d + v * t_stop + 0.5 * a * t_stop**2 - j * t_stop**3 / 6)
     d += v * ramp + 0.5 * a * ramp**2 - j * ramp**3 / 6
     v_r = v + a * ramp - 0.5 * j * ramp**2
     return d + v_r**2 / (2 * EMERGENCY_DECEL)
@@ -275,7 +275,7 @@ def _active_lines(
     ``generated`` seed 89). The lanes the ego is in count as well as the route lines: with the
     route lines alone, an ego two lanes from its route line ran its own lane's red line
     (``random`` seed 8)."""
-    out = []
+    out: list[tuple[NDArrayF64, NDArrayF64, NDArrayF64, float, int, float, float, float]] = []
     active = np.isin(ctx.light_states, (RED, YELLOW))
     if not active.any():
         return out

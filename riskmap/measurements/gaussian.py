@@ -5,6 +5,7 @@ Owen's T function.
 from __future__ import annotations
 
 import functools
+from typing import cast
 
 import numpy as np
 
@@ -41,7 +42,7 @@ def wedge_table() -> NDArrayF32:
     w = np.linspace(0.0, 1.0, WEDGE_NW)
     psi = np.arctan2(w, 1.0 - w)
     rows = [np.interp(psi, phi, row) for row in cum]  # WEDGE_NH rows of WEDGE_NW
-    return (np.asarray(rows) / (2.0 * np.pi)).astype(np.float32)
+    return cast(NDArrayF32, (np.asarray(rows) / (2.0 * np.pi)).astype(np.float32))
 
 
 def gaussian_mass_in_polygons(
@@ -112,7 +113,7 @@ def polygon_mass(
     sign = np.where(cross >= 0.0, np.float32(1.0), np.float32(-1.0))
     beyond = sign * _owen_t(h, np.stack((t_b, t_a)))
     total = inside - np.bincount(near // V, weights=beyond, minlength=K)
-    return np.clip(total, 0.0, 1.0)
+    return cast(NDArrayF64, np.clip(total, 0.0, 1.0))
 
 
 @functools.cache
@@ -144,4 +145,4 @@ def _owen_t(h: NDArrayF32, t: NDArrayF32) -> NDArrayF32:
     c = np.take(cells, i0 * nw + j0, axis=0)  # (2, E, 4)
     val = c[..., 0] + fw * c[..., 1] + fh * (c[..., 2] + fw * c[..., 3])
     val = np.copysign(val, w)
-    return val[0] - val[1]
+    return cast(NDArrayF32, val[0] - val[1])

@@ -15,6 +15,7 @@ import sys
 from functools import cache
 from pathlib import Path
 from types import ModuleType
+from typing import cast
 
 
 class SimError(RuntimeError):
@@ -93,4 +94,4 @@ def import_libsumo() -> ModuleType:
     """Import libsumo, swallowing the pyarrow-version notice it prints on stdout."""
     with contextlib.redirect_stdout(io.StringIO()):
         import libsumo
-    return libsumo
+    return cast(ModuleType, libsumo)

@@ -116,7 +116,9 @@ def sized_traffic(
     return TrafficMix(vehicles=int(np.clip(round(n), *VEHICLE_RANGE)), pedestrians=pedestrians)
 
 
-def parked_count(netmap: NetMap, region: tuple[float, float, float, float] | None, min_m: float):
+def parked_count(
+    netmap: NetMap, region: tuple[float, float, float, float] | None, min_m: float
+) -> int:
     """Parked cars for the edges that can take one in ``region``."""
     edges = {
         eid

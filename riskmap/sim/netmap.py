@@ -32,6 +32,7 @@ import gzip
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -148,7 +149,7 @@ def offset_polyline(line: NDArrayF64, offset: float) -> NDArrayF64:
     # mitre: keep the offset distance to each segment (capped for sharp joints)
     ref = np.concatenate([seg_n[:1], seg_n])
     cos = np.clip(np.einsum("pd,pd->p", n, ref), 0.5, 1.0)
-    return line + n * (offset / cos)[:, None]
+    return cast(NDArrayF64, line + n * (offset / cos)[:, None])
 
 
 def crossing_polygon(centerline: NDArrayF64, width: float) -> NDArrayF64:
@@ -201,8 +202,8 @@ def read_net_map(net_path: Path) -> NetMap:
     out = NetMap()
     loc = root.find("location")
     if loc is not None and loc.get("convBoundary"):
-        b = [float(v) for v in loc.get("convBoundary", "0,0,0,0").split(",")]
-        out.boundary = (b[0], b[1], b[2], b[3])
+        bb = [float(v) for v in loc.get("convBoundary", "0,0,0,0").split(",")]
+        out.boundary = (bb[0], bb[1], bb[2], bb[3])
 
     types: dict[str, str] = {}
     shapes: dict[str, NDArrayF64] = {}

@@ -180,7 +180,7 @@ def _netgenerate_args(config: NetworkConfig, seed: int) -> list[str]:
     ]
 
 
-def _tree(path: Path) -> ET.ElementTree:
+def _tree(path: Path) -> ET.ElementTree[ET.Element]:
     try:
         return ET.parse(path)
     except (OSError, ET.ParseError) as exc:

@@ -199,7 +199,7 @@ def make_trips(
         if ln.speed_limit and ln.lane_type == "vehicle" and not ln.id.startswith(":")
     ]
     mean_speed = float(np.mean(speeds)) if speeds else 13.9
-    base = [
+    base: list[str | Path] = [
         python(),
         tool("randomTrips.py"),
         "--net-file",
