@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any
+from typing import Any, cast
 
 import msgpack
 import orjson
@@ -240,7 +240,7 @@ def encode(obj: Any, encoding: Encoding) -> bytes:
     """Encode a plain document (dicts, lists, str, int, float, bool, None)."""
     if encoding is Encoding.json:
         return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
-    return msgpack.packb(obj, use_bin_type=True)
+    return cast(bytes, msgpack.packb(obj, use_bin_type=True))
 
 
 @dataclass(frozen=True)
@@ -266,8 +266,8 @@ def close_document(doc: OpenDocument, key: str, value: Any) -> bytes:
     if doc.encoding is Encoding.json:
         sep = b"," if doc.entries else b""
         return doc.head + sep + orjson.dumps(key) + b":" + encode(value, doc.encoding) + b"}"
-    header = msgpack.Packer().pack_map_header(doc.entries + 1)
-    return header + doc.head + msgpack.packb(key) + encode(value, doc.encoding)
+    header = cast(bytes, msgpack.Packer().pack_map_header(doc.entries + 1))
+    return header + doc.head + cast(bytes, msgpack.packb(key)) + encode(value, doc.encoding)
 
 
 __all__ = [

@@ -25,7 +25,7 @@ from riskmap.context import DrivingContext
 from riskmap.contract import TIMING_STAGES
 from riskmap.errors import MalformedBodyError, RequestError
 from riskmap.planner import build_response, plan, plan_trajectory, stage_ms
-from riskmap.synthetic import LANE_WIDTH, straight_road
+from riskmap.synthetic import LANE_WIDTH, SyntheticAgent, straight_road
 from riskmap.wire import decode_request
 from service import codecs
 from service.errors import ServiceError, logger
@@ -168,7 +168,7 @@ class PlanOutcome:
 
 def warmup_request(num_samples: int = 400) -> dict[str, Any]:
     """The synthetic scene of the warm-up: three lanes, traffic, a parked car, a green light."""
-    agents = [
+    agents: list[SyntheticAgent] = [
         {"id": "lead", "x": 25.0, "y": LANE_WIDTH, "vx": 9.0},
         {"id": "left", "x": -12.0, "y": 0.0, "vx": 11.0},
         {"id": "right", "x": 40.0, "y": 2 * LANE_WIDTH, "vx": 8.0},

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import secrets
-from typing import Annotated
+from typing import Annotated, cast
 
 from fastapi import Depends, Request, Security
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
@@ -19,19 +19,19 @@ bearer = HTTPBearer(auto_error=False, scheme_name="Bearer")
 
 
 async def get_settings(request: Request) -> Settings:
-    return request.app.state.settings
+    return cast(Settings, request.app.state.settings)
 
 
 async def get_runtime(request: Request) -> PlanningRuntime:
-    return request.app.state.runtime
+    return cast(PlanningRuntime, request.app.state.runtime)
 
 
 async def get_limiter(request: Request) -> ConcurrencyLimiter:
-    return request.app.state.limiter
+    return cast(ConcurrencyLimiter, request.app.state.limiter)
 
 
 async def get_metrics(request: Request) -> ServiceMetrics:
-    return request.app.state.metrics
+    return cast(ServiceMetrics, request.app.state.metrics)
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]

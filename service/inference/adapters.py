@@ -52,13 +52,13 @@ def predictor_adapter(sessions: dict[str, Any], manifest: Manifest) -> InferFn:
         raise ModelLoadError(f"{manifest.name}: bad feature_spec in the manifest: {exc}") from None
 
     heads, form, state_features = _risk_heads(sessions, manifest)
-    names = list(OUTPUT_NAMES) + (["context"] if heads is not None else [])
+    run_names = list(OUTPUT_NAMES) + (["context"] if heads is not None else [])
     head_names = list(RISK_HEADS_OUTPUT_SPEC)
 
     def infer(ctx: DrivingContext) -> Inference:
         feeds, index = predictor_feeds(ctx, spec)
-        values = session.run(names, feeds)
-        outputs = dict(zip(names, values, strict=True))
+        values = session.run(run_names, feeds)
+        outputs = dict(zip(run_names, values, strict=True))
         prediction = prediction_from_outputs(outputs, index, ctx)
         if heads is None:
             return Inference(prediction, None)
