@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TypedDict, cast
 
 import numpy as np
 
@@ -198,7 +199,7 @@ def sample_lattice(
     tp = t_eval[..., None] ** powers  # (n_long, 31, 5)
     held = t[None, :] > t_end[:, None]  # every profile holds its end speed after t_end
     run_on = np.where(held, v_end[:, None] * (t[None, :] - t_end[:, None]), 0.0)  # (n_long, 31)
-    profiles = (v_end, t_end, t_lat, stop_time, tp, held, run_on)
+    profiles = cast(tuple[NDArrayF64, ...], (v_end, t_end, t_lat, stop_time, tp, held, run_on))
     # a line is sampled with paths in the plane at low speed, or when the ego's heading is too
     # far from the line's for the Frenet decoupling (riskmap.lowspeed); otherwise in Frenet
     low = [v0 < cfg.low_speed or heading_offset(ref) > cfg.path_heading for ref in ctx.routes]
@@ -334,7 +335,16 @@ def _frenet_lattice(
     xy, yaw, v, a, curv = (
         x.reshape(count, m, *x.shape[4:])
         for x in cartesian_states(
-            x_r, y_r, th, kr, lon_prof[1][:, None], lon_prof[2][:, None], *lat_prof, 0.0
+            x_r,
+            y_r,
+            th,
+            kr,
+            lon_prof[1][:, None],
+            lon_prof[2][:, None],
+            lat_prof[0],
+            lat_prof[1],
+            lat_prof[2],
+            0.0,
         )
     )
     ss_d = np.broadcast_to(lon_prof[1][:, None], shape).reshape(-1, m)
@@ -402,6 +412,18 @@ def _crooked_stops(
     return np.where(ok, excess, np.inf)
 
 
+class SampleLabels(TypedDict):
+    """The per-sample fields of :class:`Lattice` besides the states (its keyword arguments)."""
+
+    route_index: NDArrayInt
+    d_end: NDArrayF64
+    v_end: NDArrayF64
+    stop_time: NDArrayF64
+    feasible: NDArrayBool
+    excess: NDArrayF64
+    grid: tuple[int, int]
+
+
 def _sample_labels(
     R: int,
     n_d: int,
@@ -410,7 +432,7 @@ def _sample_labels(
     v_end: NDArrayF64,
     stop_time: NDArrayF64,
     excess: NDArrayF64,
-) -> dict[str, object]:
+) -> SampleLabels:
     """The per-sample fields of :class:`Lattice` besides the states: line, end offset (from
     ``offs`` (R, n_d)), end speed, stop time (``v_end``, ``stop_time`` (n_long,)), feasibility
     and excess (S,), and the grid."""
@@ -534,7 +556,10 @@ def trajectory_lattice(ctx: DrivingContext, future: NDArrayF64) -> Lattice:
     yaw_rate = np.gradient(yaw, DT)
     curvature = np.where(v > 1.0, yaw_rate / np.maximum(v, 1e-6), 0.0)
     s, d = ctx.routes[0].project_brute(xy)
-    one = lambda x: np.asarray(x, dtype=np.float64)[None]  # noqa: E731
+
+    def one(x: NDArrayF64) -> NDArrayF64:
+        return np.asarray(x, dtype=np.float64)[None]
+
     return Lattice(
         xy=xy[None],
         yaw=one(yaw),

@@ -5,6 +5,8 @@ jerk-optimal quintic and quartic polynomials, their evaluation, the lateral prof
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from riskmap.contract import DT, TRAJECTORY_STEPS
@@ -109,7 +111,7 @@ def lateral_basis(t_end: NDArrayF64) -> LateralBasis:
     t = np.minimum(T_GRID[None, :], ends[:, None])  # (n_ends, 31)
     tp = t[..., None] ** np.arange(6)  # (n_ends, 31, 6)
     held = (ends[:, None] < T_GRID[None, :])[:, None, :]  # (n_ends, 1, 31)
-    return ends, which, tp, held
+    return cast(LateralBasis, (ends, which, tp, held))
 
 
 def lateral_profiles(

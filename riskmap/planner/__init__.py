@@ -338,8 +338,6 @@ def plan_request(
     )
 
 
-
-
 __all__ = [
     "CURVE_MIN_SPEED",
     "CURVE_PREVIEW_DECEL",

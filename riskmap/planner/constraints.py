@@ -4,6 +4,8 @@ lines, following distance, stops on another lane's line), and which are safe but
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from riskmap.lattice import (
@@ -76,11 +78,12 @@ def hard_constraints(lat: Lattice, m: Measurements) -> tuple[NDArrayBool, dict[s
 def safe_but_infeasible(lat: Lattice, m: Measurements) -> NDArrayBool:
     """(S,) samples that fail only the kinematic limits (0 < ``lat.excess`` < inf) and pass
     every safety constraint (static obstacles, red lights, collision, following distance)."""
-    return (
+    return cast(
+        NDArrayBool,
         (lat.excess > 0.0)
         & np.isfinite(lat.excess)
         & ~np.any(m.d_sdf < 0.0, axis=1)
         & ~m.crosses_red
         & ~np.any(m.p_col > P_COL_MAX, axis=1)
-        & (np.ones(lat.count, dtype=bool) if m.too_close is None else ~m.too_close)
+        & (np.ones(lat.count, dtype=bool) if m.too_close is None else ~m.too_close),
     )

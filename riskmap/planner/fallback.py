@@ -51,9 +51,9 @@ def hazard_gap(ctx: DrivingContext, m: Measurements | None = None) -> float:
             gaps.append(float(pts[inside, 0].min()) - half_l)
     if m is not None and m.d_tl.size:
         first = m.d_tl[:, 0]
-        ahead = first[(first > 0.0) & (first < D_TL_NONE)]
-        if ahead.size:
-            gaps.append(float(ahead.min()) + ctx.ego_speed * 0.1)
+        line_gaps = first[(first > 0.0) & (first < D_TL_NONE)]
+        if line_gaps.size:
+            gaps.append(float(line_gaps.min()) + ctx.ego_speed * 0.1)
     return float(min(gaps))
 
 

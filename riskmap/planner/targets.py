@@ -4,6 +4,8 @@ sample's route line asks for less (previewed at a comfortable deceleration).
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from riskmap.context import DrivingContext
@@ -36,7 +38,7 @@ def curve_speed_envelope(ref: ReferenceLine) -> NDArrayF64:
         CURVE_LATERAL_ACCEL / np.maximum(np.abs(ref.curvature), 1e-9), CURVE_MIN_SPEED**2
     )  # (P,) m^2/s^2
     ahead = np.minimum.accumulate((v2 + 2.0 * CURVE_PREVIEW_DECEL * s)[::-1])[::-1]
-    return np.sqrt(np.maximum(ahead - 2.0 * CURVE_PREVIEW_DECEL * s, 0.0))
+    return cast(NDArrayF64, np.sqrt(np.maximum(ahead - 2.0 * CURVE_PREVIEW_DECEL * s, 0.0)))
 
 
 def target_speeds(ctx: DrivingContext, lat: Lattice) -> NDArrayF64:

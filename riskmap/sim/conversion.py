@@ -6,7 +6,7 @@ tracks and frames (see :mod:`riskmap.sim.simulate` for the conventions and the s
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -93,7 +93,9 @@ def compass_to_yaw(angle_deg: NDArrayF64) -> NDArrayF64:
 
 def front_to_center(front: NDArrayF64, yaw: NDArrayF64, length: NDArrayF64) -> NDArrayF64:
     """Box centres (..., 2) from front-bumper centres (..., 2), yaw (...) rad, length (...) m."""
-    return front - 0.5 * length[..., None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+    return cast(
+        NDArrayF64, front - 0.5 * length[..., None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+    )
 
 
 def runs(xy: NDArrayF64, valid: NDArrayBool, jump_m: float = JUMP_M) -> NDArrayInt:
@@ -306,7 +308,7 @@ def _box(center: NDArrayF64, yaw: float, length: float, width: float) -> NDArray
     """(4, 2) corners of a box (m) centred at ``center`` with heading ``yaw`` rad, CCW order."""
     c, s = np.cos(yaw), np.sin(yaw)
     local = 0.5 * np.array([[length, width], [-length, width], [-length, -width], [length, -width]])
-    return center + local @ np.array([[c, s], [-s, c]])
+    return cast(NDArrayF64, center + local @ np.array([[c, s], [-s, c]]))
 
 
 def parked_obstacles(raw: RawLog) -> list[StaticObstacle]:
