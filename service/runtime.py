@@ -22,9 +22,11 @@ from typing import Any
 from riskmap import _kernels
 from riskmap.allocator import tune_malloc
 from riskmap.context import DrivingContext
-from riskmap.contract import TIMING_STAGES
+from riskmap.contract import TIMING_STAGES, PlanRequest
+from riskmap.cost import CostParams
 from riskmap.errors import MalformedBodyError, RequestError
-from riskmap.planner import build_response, plan, plan_trajectory, stage_ms
+from riskmap.planner import run_cycle, stage_ms
+from riskmap.prediction import Prediction
 from riskmap.synthetic import LANE_WIDTH, SyntheticAgent, straight_road
 from riskmap.wire import decode_request
 from service import codecs
@@ -36,6 +38,12 @@ from service.inference import (
     load_model,
 )
 from service.settings import Settings
+
+
+def _inferred(inference: Inference) -> tuple[Prediction, CostParams | None]:
+    """An adapter's :class:`Inference` as :func:`riskmap.planner.run_cycle` takes it."""
+    return inference.prediction, inference.params
+
 
 # ---------------------------------------------------------------------------------------------
 # Sample-rate estimate
@@ -277,59 +285,50 @@ class PlanningRuntime:
             raise ServiceError(503, "the model is not loaded", headers=self._retry_after())
         s = self.settings
         t0 = time.perf_counter()
+        # deadline_ms tightens the real-time budget for a request; it never loosens it
+        budget_ms = s.budget_ms
+
+        def sample_count(
+            ctx: DrivingContext, req: PlanRequest, t_inference: float
+        ) -> tuple[int, list[str]]:
+            opts = req.options
+            requested = opts.num_samples
+            if not budget:
+                return requested, []
+            left_ms = budget_ms - (t_inference - t_start) * 1e3
+            samples, per = self.estimator.affordable(
+                requested, ctx.num_agents, opts.return_, left_ms, s.min_samples
+            )
+            if samples >= requested:
+                return requested, []
+            return samples, [
+                f"deadline: planned with {samples} of the {requested} requested samples to "
+                f"fit the {budget_ms:g} ms budget ({max(left_ms, 0.0):.1f} ms were left "
+                f"before planning, an estimated {per:.3f} ms per sample with "
+                f"{ctx.num_agents} agents; floor {s.min_samples})"
+            ]
+
         try:
             req = decode_request(raw, request.encoding)
             t1 = time.perf_counter()
-            ctx = DrivingContext.from_request(req, self.limits)
+            opts = req.options
+            if opts.deadline_ms is not None:
+                budget_ms = min(s.budget_ms, opts.deadline_ms)
+            cycle = run_cycle(
+                req,
+                limits=self.limits,
+                infer=lambda ctx: _inferred(model.infer(ctx)),
+                sample_count=sample_count,
+                model=model.ref,
+            )
         except MalformedBodyError as exc:
             raise ServiceError(400, str(exc)).encoded(response) from None
         except RequestError as exc:
             raise ServiceError.from_request_error(exc).encoded(response) from None
-        t2 = time.perf_counter()
-        inference = model.infer(ctx)
-        t3 = time.perf_counter()
-
-        opts = req.options
-        # deadline_ms tightens the real-time budget for this request; it never loosens it
-        budget_ms = s.budget_ms if opts.deadline_ms is None else min(s.budget_ms, opts.deadline_ms)
-        requested = opts.num_samples
-        samples = requested
-        warnings: list[str] = []
-        degraded: list[str] = []
-        if budget:
-            left_ms = budget_ms - (t3 - t_start) * 1e3
-            samples, per = self.estimator.affordable(
-                requested, ctx.num_agents, opts.return_, left_ms, s.min_samples
-            )
-            if samples < requested:
-                degraded.append("deadline")
-                warnings.append(
-                    f"deadline: planned with {samples} of the {requested} requested samples to "
-                    f"fit the {budget_ms:g} ms budget ({max(left_ms, 0.0):.1f} ms were left "
-                    f"before planning, an estimated {per:.3f} ms per sample with "
-                    f"{ctx.num_agents} agents; floor {s.min_samples})"
-                )
-        # without per-sample values in the answer, the exact lazy selection gives plan's choice
-        planner = plan_trajectory if opts.return_ == "trajectory" else plan
-        result = planner(ctx, inference.prediction, inference.params, samples)
-        t4 = time.perf_counter()
-        if ctx.warnings:
-            degraded.append("clipped")
-        status = result.status
-        if degraded and status == "ok":
-            status = "degraded"
-        out = build_response(
-            result,
-            ctx,
-            request_id=req.request_id,
-            model=model.ref,
-            return_level=opts.return_,
-            frame=opts.output_frame,
-            status=status,
-            warnings=warnings,
-            prediction=inference.prediction if opts.predictions else None,
-        )
-        out.pop("timing_ms", None)
+        t2, t3, t4 = cycle.marks
+        out, result, status, requested = cycle.document, cycle.result, cycle.status, cycle.requested
+        degraded = cycle.degraded
+        ctx = cycle.ctx
         head = codecs.encode_open(out, response.encoding)
         t5 = time.perf_counter()
         timing = stage_ms(TIMING_STAGES, (t0, t1, t2, t3, t4, t5))

@@ -35,6 +35,7 @@ from riskmap.lattice.frenet import (
     frenet_start,
     frenet_to_cartesian,
     heading_offset,
+    stop_heading_ok,
 )
 from riskmap.lattice.polynomials import (
     HORIZON_S,
@@ -360,37 +361,6 @@ def _frenet_lattice(
         xy=xy, yaw=yaw, v=v, a=a, curvature=curv, jerk=jerk, s=ss, d=dd,
         **_sample_labels(R, n_d, n_long, offs_all, v_end, stop_time, excess),
     )  # fmt: skip
-
-
-def stop_heading_ok(
-    yaw_end: NDArrayF64,
-    line_heading_end: NDArrayF64,
-    v_end: NDArrayF64,
-    now_dev: NDArrayF64,
-    max_dev: float,
-) -> NDArrayBool:
-    """(S,) samples that do not end at standstill crooked on their line.
-
-    A sample ending slower than 0.1 m/s must end within ``max(max_dev, now_dev + 0.05)`` rad
-    of its line's heading there. Lateral motion planned in time (the Frenet quintics) ends at
-    the stop with a heading set by the ratio of the lateral to the longitudinal deceleration,
-    not by the line: a stop sample across half a lane ended 0.3-0.5 rad off the line, and a
-    closed-loop ego braking into a queue mid-lane-change stood 0.23 rad across the lane line,
-    its rear in the next lane, until traffic from behind hit it (``grid`` seed 9 under lag).
-    An ego already off the line (standing across it) may stop as it is, never worse.
-
-    Args:
-        yaw_end: (S,) rad, each sample's last heading (ego frame).
-        line_heading_end: (S,) rad, its line's heading at its last station (ego frame).
-        v_end: (S,) m/s, its last speed.
-        now_dev: (S,) rad, |ego heading - line heading| at the ego's projection, per sample's line.
-        max_dev: rad.
-
-    Returns:
-        (S,) bool.
-    """
-    dev = np.abs(wrap_angle(yaw_end - line_heading_end))
-    return (v_end >= 0.1) | (dev <= np.maximum(max_dev, now_dev + 0.05))
 
 
 def _crooked_stops(

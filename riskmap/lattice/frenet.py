@@ -1,5 +1,6 @@
 """Frenet <-> Cartesian for the lattice: the ego's start state on a reference line and the
-Cartesian states (position, yaw, speed, acceleration, curvature) of Frenet samples.
+Cartesian states (position, yaw, speed, acceleration, curvature) of Frenet samples, and whether
+a sample ends its stop along its line (:func:`stop_heading_ok`).
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import numpy as np
 
 from riskmap.geometry.polyline import ReferenceLine
 from riskmap.geometry.se2 import wrap_angle
-from riskmap.types import NDArrayF64
+from riskmap.types import NDArrayBool, NDArrayF64
 
 
 def frenet_start(
@@ -99,3 +100,34 @@ def heading_offset(ref: ReferenceLine) -> float:
     """|angle| between the ego's heading (+x of the ego frame) and ``ref`` at the ego's
     projection onto it, rad."""
     return float(abs(wrap_angle(ref.origin_state[2])))
+
+
+def stop_heading_ok(
+    yaw_end: NDArrayF64,
+    line_heading_end: NDArrayF64,
+    v_end: NDArrayF64,
+    now_dev: NDArrayF64,
+    max_dev: float,
+) -> NDArrayBool:
+    """(S,) samples that do not end at standstill crooked on their line.
+
+    A sample ending slower than 0.1 m/s must end within ``max(max_dev, now_dev + 0.05)`` rad
+    of its line's heading there. Lateral motion planned in time (the Frenet quintics) ends at
+    the stop with a heading set by the ratio of the lateral to the longitudinal deceleration,
+    not by the line: a stop sample across half a lane ended 0.3-0.5 rad off the line, and a
+    closed-loop ego braking into a queue mid-lane-change stood 0.23 rad across the lane line,
+    its rear in the next lane, until traffic from behind hit it (``grid`` seed 9 under lag).
+    An ego already off the line (standing across it) may stop as it is, never worse.
+
+    Args:
+        yaw_end: (S,) rad, each sample's last heading (ego frame).
+        line_heading_end: (S,) rad, its line's heading at its last station (ego frame).
+        v_end: (S,) m/s, its last speed.
+        now_dev: (S,) rad, |ego heading - line heading| at the ego's projection, per sample's line.
+        max_dev: rad.
+
+    Returns:
+        (S,) bool.
+    """
+    dev = np.abs(wrap_angle(yaw_end - line_heading_end))
+    return (v_end >= 0.1) | (dev <= np.maximum(max_dev, now_dev + 0.05))
