@@ -144,7 +144,7 @@ def render_doc_section(doc: dict[str, Any]) -> str:
         "",
         f"Run on {doc['created']} with `{doc['command']}` ({doc['wall_s'] / 60:.0f} min).",
         "",
-        f"Machine: {m['cpus']} cores ({m['processor']}), no GPU, {m['platform']}, Python "
+        f"Machine: {m['cpu_count']} cores ({m['processor']}), no GPU, {m['platform']}, Python "
         f"{m['python']}; load average {m.get('load_average', '?')} at the end (1, 5, 15 min: "
         "above 2 means other jobs shared the machine and inflated the latencies).",
         "",

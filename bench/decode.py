@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import sys
 import time
@@ -35,6 +34,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from riskmap.contract import parse_request  # noqa: E402
 from riskmap.errors import MalformedBodyError, RequestError  # noqa: E402
+from riskmap.machine import machine_info  # noqa: E402
 from riskmap.wire import decode_request  # noqa: E402
 from service import bench_request, light_request  # type: ignore[attr-defined]  # noqa: E402
 
@@ -144,12 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     out = ROOT / "bench" / "results" / "decode.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    machine = {
-        "python": platform.python_version(),
-        "machine": platform.machine(),
-        "processor": platform.processor(),
-        "time": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-    }
+    machine = machine_info()
     out.write_text(json.dumps({"machine": machine, "valid": rows, "hostile": bad}, indent=1))
     print(f"\nwrote {out.relative_to(ROOT)}")
     return 0

@@ -22,11 +22,9 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
-from datetime import UTC, datetime  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -39,6 +37,7 @@ from riskmap import _kernels  # noqa: E402
 from riskmap import measurements as meas  # noqa: E402
 from riskmap.context import DrivingContext  # noqa: E402
 from riskmap.lattice import sample_lattice  # noqa: E402
+from riskmap.machine import cpu_model, machine_info  # noqa: E402
 
 AV2_DIR = ROOT.parent / "shared" / "data" / "av2" / "motion_forecasting"
 BACKENDS = ("numpy", "scalar", "auto")
@@ -145,17 +144,13 @@ def main(argv: list[str] | None = None) -> int:
     load_end = os.getloadavg()
     print(
         f"p50 ms per call; x: CPU speed-up over numpy; load average (1 min) "
-        f"{load_start[0]:.2f} -> {load_end[0]:.2f}; {platform.processor() or platform.machine()}"
+        f"{load_start[0]:.2f} -> {load_end[0]:.2f}; {cpu_model()}"
     )
     doc = {
         "benchmark": "planner kernels: numpy vs compiled scalar vs compiled AVX2",
         "machine": {
-            "platform": platform.platform(),
-            "cpu_count": os.cpu_count(),
-            "numpy": np.__version__,
-            "kernels": _kernels.status(),
+            **machine_info(),
             "load_avg_1min_start_end": [round(load_start[0], 2), round(load_end[0], 2)],
-            "date": datetime.now(UTC).isoformat(timespec="seconds"),
         },
         "rounds": args.rounds,
         "rows": rows,

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import platform
 import tempfile
 import time
 from datetime import UTC, datetime
@@ -41,18 +40,8 @@ from model_export.export import (
     random_feeds,
 )
 from model_export.networks import INPUT_KEYS, OUTPUT_KEYS
-
-
-def summarize(ms: list[float]) -> dict[str, float]:
-    a = np.asarray(ms)
-    return {
-        "p50_ms": float(np.percentile(a, 50)),
-        "p90_ms": float(np.percentile(a, 90)),
-        "p99_ms": float(np.percentile(a, 99)),
-        "max_ms": float(a.max()),
-        "mean_ms": float(a.mean()),
-        "runs": len(ms),
-    }
+from riskmap.machine import latency_summary as summarize
+from riskmap.machine import machine_info
 
 
 def time_fn(
@@ -152,10 +141,7 @@ def main() -> int:
         "benchmark": "model",
         "created": datetime.now(UTC).replace(microsecond=0).isoformat(),
         "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "cpus": __import__("os").cpu_count(),
-            "python": platform.python_version(),
+            **machine_info(),
             "torch": torch.__version__,
             "onnxruntime": __import__("onnxruntime").__version__,
         },

@@ -57,12 +57,10 @@ import argparse  # noqa: E402
 import gc  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
-import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
-from datetime import UTC, datetime  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -72,6 +70,8 @@ from riskmap import _kernels  # noqa: E402
 from riskmap.allocator import tune_malloc  # noqa: E402
 from riskmap.context import HISTORY_T, DrivingContext  # noqa: E402
 from riskmap.contract import AGENT_TYPES, AgentType  # noqa: E402
+from riskmap.machine import latency_summary as summarize  # noqa: E402
+from riskmap.machine import machine_info  # noqa: E402
 from riskmap.planner import PlanResult, plan, plan_trajectory  # noqa: E402
 from riskmap.prediction import FUTURE_T, ConstantVelocityConfig, Prediction  # noqa: E402
 from riskmap.synthetic import LANE_WIDTH, straight_road  # noqa: E402
@@ -625,19 +625,6 @@ def build_scenes(seed: int, n_agents: int, count: int) -> list[Scene]:
     return out
 
 
-def summarize(ms: list[float]) -> dict[str, float]:
-    """p50 / p90 / p99 / max / mean of timings in ms."""
-    a = np.asarray(ms)
-    p50, p90, p99 = np.percentile(a, [50, 90, 99])
-    return {
-        "p50_ms": float(p50),
-        "p90_ms": float(p90),
-        "p99_ms": float(p99),
-        "max_ms": float(a.max()),
-        "mean_ms": float(a.mean()),
-    }
-
-
 def time_calls(fn: Callable[[int], Any], runs: int, warmup: int) -> tuple[list[float], list[Any]]:
     """Call ``fn(i)`` ``warmup`` times untimed, then ``runs`` times timed (ms) with results."""
     for i in range(warmup):
@@ -775,37 +762,6 @@ def thread_line(threads: dict[str, Any]) -> str:
         return f"threads: {env}; threadpoolctl: not installed (cannot confirm)"
     seen = ", ".join(f"{p['internal_api']}={p['num_threads']}" for p in tpc["pools"])
     return f"threads: {env}; threadpoolctl {'agrees' if tpc['agrees'] else 'DISAGREES'}: {seen}"
-
-
-def cpu_model() -> str:
-    """platform.processor(), or the model name from /proc/cpuinfo where that is empty."""
-    name = platform.processor()
-    if name and name not in ("x86_64", "aarch64"):
-        return name
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return name
-
-
-def machine_info() -> dict[str, Any]:
-    """Where the numbers come from."""
-    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-    return {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "processor": cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "usable_cpus": affinity,
-        "python": sys.version.split()[0],
-        "numpy": np.__version__,
-        "kernels": _kernels.status(),
-        "load_avg_1_5_15": [round(x, 2) for x in os.getloadavg()],
-        "date": datetime.now(UTC).isoformat(timespec="seconds"),
-    }
 
 
 def fmt_samples(row: dict[str, Any]) -> str:

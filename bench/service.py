@@ -29,7 +29,6 @@ import argparse
 import asyncio
 import json
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -47,6 +46,7 @@ sys.path.insert(0, str(ROOT))
 
 from clients.local_service import LocalService  # noqa: E402
 from riskmap.contract import TIMING_KEYS  # noqa: E402
+from riskmap.machine import machine_info  # noqa: E402
 from riskmap.synthetic import LANE_WIDTH, straight_road  # noqa: E402
 
 ORIGIN = (4000.0, -1400.0)
@@ -420,32 +420,12 @@ def summarize_answers(
 # Report
 # ---------------------------------------------------------------------------------------------
 def machine() -> dict[str, Any]:
-    model = next(
-        (
-            ln.split(":", 1)[1].strip()
-            for ln in Path("/proc/cpuinfo").read_text().splitlines()
-            if ln.startswith("model name")
-        ),
-        platform.processor(),
-    )
-    mem = next(
-        (
-            int(ln.split()[1]) / 2**20
-            for ln in Path("/proc/meminfo").read_text().splitlines()
-            if ln.startswith("MemTotal")
-        ),
-        float("nan"),
-    )
+    """:func:`riskmap.machine.machine_info` and the web stack's versions."""
     import fastapi
     import uvicorn
 
     return {
-        "cpu": model,
-        "cores": os.cpu_count(),
-        "memory_gib": round(mem, 1),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
+        **machine_info(),
         "fastapi": fastapi.__version__,
         "uvicorn": uvicorn.__version__,
         "note": "client and server share the same cores over loopback",
@@ -689,7 +669,7 @@ def main(argv: list[str] | None = None) -> int:
         print(line)
     m = report["machine"]
     print(
-        f"\n{m['cpu']}, {m['cores']} cores; 1-min load average at start/end: "
+        f"\n{m['processor']}, {m['cpu_count']} cores; 1-min load average at start/end: "
         f"{m['load_avg_1min_start_end']} (other processes share the cores)"
     )
     for name, v in report["verdicts"].items():

@@ -21,11 +21,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from collections.abc import Callable
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from riskmap.context import DrivingContext  # noqa: E402
 from riskmap.features import FeatureSpec  # noqa: E402
+from riskmap.machine import machine_info  # noqa: E402
 from riskmap.model_io import predictor_feeds  # noqa: E402
 from service.inference import predictor_session_options  # noqa: E402
 
@@ -174,12 +173,9 @@ def main(argv: list[str] | None = None) -> int:
     doc = {
         "benchmark": "predictor session.run per onnxruntime session-option variant",
         "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor(),
-            "cpu_count": os.cpu_count(),
+            **machine_info(),
             "onnxruntime": ort.__version__,
             "load_avg_1min_start_end": [round(load_start[0], 2), round(load_end[0], 2)],
-            "date": datetime.now(UTC).isoformat(timespec="seconds"),
         },
         "inputs": source,
         "runs": args.runs,

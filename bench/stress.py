@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -132,9 +131,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['case']:46s} {r['samples']:5d} {r['plan_ms']:9.0f} "
             f"{r['timing_ms'].get('measurements', float('nan')):9.0f} {rss:>13s}"
         )
+    from riskmap.machine import machine_info
+
     doc: dict[str, Any] = {
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
-        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()},
+        "machine": machine_info(),
         "rows": rows,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

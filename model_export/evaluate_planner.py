@@ -28,7 +28,6 @@ reported as ``no_selectable``). All methods are evaluated on the same windows.
 from __future__ import annotations
 
 import json
-import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -50,6 +49,7 @@ from model_export.train_cost import (
     train_cost,
 )
 from riskmap.cost import CostParams, default_params, evaluate_cost
+from riskmap.machine import describe_machine
 from riskmap.metrics import summarize
 from riskmap.model_io import cost_params_from_outputs
 
@@ -276,7 +276,7 @@ def run_tables(
     }
     doc = {
         "created": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "machine": f"{platform.platform()}, {__import__('os').cpu_count()} CPUs, no GPU",
+        "machine": describe_machine(),
         "cost_data_manifest": json.loads((Path(root) / "manifest.json").read_text()),
         "training": {n: {k: s[k] for k in ("best_val_ade", "best_epoch", "wall_time_s",
                                            "train_windows")} for n, s in trained.items()},

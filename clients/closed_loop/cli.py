@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -28,6 +27,7 @@ from clients.closed_loop.report import (
     summarize,
     table_row,
 )
+from riskmap.machine import machine_info
 from riskmap.sim.kinds import KINDS
 
 
@@ -225,13 +225,8 @@ def check_service(url: str, timeout: float = 30.0, api_key: str | None = None) -
 
 
 def machine() -> dict[str, Any]:
-    """The machine the numbers come from."""
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpus": os.cpu_count(),
-        "processor": platform.processor() or platform.machine(),
-    }
+    """The machine the numbers come from (:func:`riskmap.machine.machine_info`)."""
+    return machine_info()
 
 
 def run(args: argparse.Namespace) -> int:

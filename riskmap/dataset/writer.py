@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
 import pickle
-import platform
 import re
 import shutil
 import tempfile
@@ -47,6 +45,7 @@ from riskmap.extract import (
     window_frames,
 )
 from riskmap.features import MAP_TYPES
+from riskmap.machine import machine_info
 from riskmap.scene import Scene
 
 # ---------------------------------------------------------------------------------------------
@@ -240,11 +239,7 @@ class DatasetWriter:
             "skipped_examples": self.skipped_examples,
             "generation": {
                 "wall_time_s": None if wall_time_s is None else round(float(wall_time_s), 2),
-                "machine": {
-                    "platform": platform.platform(),
-                    "cpus": os.cpu_count(),
-                    "python": platform.python_version(),
-                },
+                "machine": machine_info(),
             },
             **(extra or {}),
         }
