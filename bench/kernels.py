@@ -20,7 +20,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
-import importlib.util  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -33,7 +32,7 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from riskmap import _kernels  # noqa: E402
+from riskmap import _kernels, urban  # noqa: E402
 from riskmap import measurements as meas  # noqa: E402
 from riskmap.context import DrivingContext  # noqa: E402
 from riskmap.lattice import sample_lattice  # noqa: E402
@@ -45,12 +44,8 @@ KERNELS = ("lattice", "d_ref", "d_sdf", "p_col")
 
 
 def bench_planner() -> Any:
-    spec = importlib.util.spec_from_file_location("bench_planner", ROOT / "bench" / "planner.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    """The scenes of bench/planner.py (:mod:`riskmap.urban`)."""
+    return urban
 
 
 def cases(bp: Any) -> dict[str, list[tuple[DrivingContext, Any, int]]]:

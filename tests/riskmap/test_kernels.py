@@ -9,8 +9,6 @@ bench/planner.py and on the real AV2 frames, and the planner picks the same samp
 
 from __future__ import annotations
 
-import functools
-import importlib.util
 import json
 import os
 import subprocess
@@ -23,7 +21,7 @@ import numpy as np
 import pytest
 
 import riskmap.measurements as meas
-from riskmap import _kernels
+from riskmap import _kernels, urban
 from riskmap.context import DrivingContext
 from riskmap.extract import extract_request, frames_with_history
 from riskmap.io.av2 import read_av2_scenario
@@ -36,15 +34,10 @@ ROOT = Path(__file__).resolve().parents[2]
 COMPILED = ("scalar", "auto")  # the two compiled paths (auto: AVX2 where the CPU has it)
 
 
-@functools.cache
 def bench_module() -> ModuleType:
-    """bench/planner.py (its scene generator and six-mode prediction)."""
-    spec = importlib.util.spec_from_file_location("bench_planner", ROOT / "bench" / "planner.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # its dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
+    """The scenes of bench/planner.py: :mod:`riskmap.urban` (scene generator and six-mode
+    prediction)."""
+    return urban
 
 
 @pytest.fixture(scope="module")
