@@ -29,7 +29,6 @@ import numpy as np
 
 from clients.closed_loop.config import (
     BOX_CHECK_M,
-    DT,
     FREE_AHEAD_M,
     FREE_LIGHT_M,
     FREE_MARGIN_M,
@@ -39,7 +38,8 @@ from clients.closed_loop.config import (
     STANDSTILL_MPS,
     STUCK_S,
 )
-from clients.closed_loop.route import _edge_of, segment_crossings
+from clients.closed_loop.route import edge_of, segment_crossings
+from riskmap.contract import DT
 from riskmap.metrics import boxes_overlap
 from riskmap.sim.conversion import LIGHT_LUT, RED, UNKNOWN, YELLOW
 from riskmap.sim.netmap import NetMap, SignalGroup
@@ -153,7 +153,7 @@ class _CheckMixin:
         """LIGHT_STATES code, when the step began (``now``: after it), of the link the ego
         takes from lane ``g``."""
         state = (self.tls_state if now else self.prev_tls_state).get(g.tls_id, "")
-        edge = _edge_of(g.lane_id)
+        edge = edge_of(g.lane_id)
         nxt = None
         if edge in self.route_edges:
             i = self.route_edges.index(edge)
@@ -163,7 +163,7 @@ class _CheckMixin:
             int(LIGHT_LUT[ord(state[i])])
             for i, lk in enumerate(links)
             if i < len(state)
-            and any(a == g.lane_id and nxt is not None and _edge_of(b) == nxt for a, b, _ in lk)
+            and any(a == g.lane_id and nxt is not None and edge_of(b) == nxt for a, b, _ in lk)
         ]
         if codes:
             return max(codes)  # one movement; its links share a state
@@ -224,7 +224,7 @@ class _CheckMixin:
         lanes (the ego may be in any of them)."""
         lane = self.ls.vehicle.getLaneID(self.ego)
         own = self.signal_of_lane.get(lane)
-        end = self.edge_end.get(_edge_of(lane)) if own is not None else None
+        end = self.edge_end.get(edge_of(lane)) if own is not None else None
         if own is not None and end is not None and end - s_front <= FREE_LIGHT_M:
             return self._movement_state(own, now=True) in (RED, YELLOW)
         for edge, groups in self.route_signals:

@@ -12,8 +12,9 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from clients.closed_loop.config import BLIND_SPEED, DT, FALLBACK_DECEL, EpisodeConfig
+from clients.closed_loop.config import BLIND_SPEED, FALLBACK_DECEL, EpisodeConfig
 from clients.closed_loop.route import yaw_to_compass
+from riskmap.contract import DT
 from riskmap.kinematic import tracking_move
 from riskmap.types import NDArrayF64
 

@@ -16,7 +16,6 @@ import numpy as np
 
 from clients.closed_loop.checks import _CheckMixin
 from clients.closed_loop.config import (
-    DT,
     STUCK_S,
     EpisodeConfig,
     EpisodeResult,
@@ -27,8 +26,9 @@ from clients.closed_loop.estimation import EgoEstimator, Estimation
 from clients.closed_loop.failures import FailureDrawer, Snapshot, ego_box, rerun_command
 from clients.closed_loop.report import jerk_stats
 from clients.closed_loop.request import _RequestMixin
-from clients.closed_loop.route import _polygon_box
+from clients.closed_loop.route import polygon_box
 from clients.closed_loop.world import _WorldMixin
+from riskmap.contract import DT
 from riskmap.scene import SceneError
 from riskmap.sim._tools import SimError
 from riskmap.types import NDArrayF64
@@ -63,7 +63,7 @@ class _Episode(_WorldMixin, _RequestMixin, _CheckMixin):
             self._setup()
             self.result.setup_s = time.perf_counter() - t_start
             self.pairs: set[tuple[str, str]] = set()
-            self.parked_obs = [(ob.id, _polygon_box(ob.polygon)) for ob in self.parked_boxes]
+            self.parked_obs = [(ob.id, polygon_box(ob.polygon)) for ob in self.parked_boxes]
             self._start_estimator()
             self.stuck_steps = 0
             self.failures = FailureDrawer(self.cfg, self.result.world)

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clients.closed_loop.config import DT, NOISE_SEED_TAG
+from clients.closed_loop.config import NOISE_SEED_TAG
+from riskmap.contract import DT
 from riskmap.types import NDArrayF64
 
 

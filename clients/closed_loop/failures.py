@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from clients.closed_loop.config import DT, EpisodeConfig
+from clients.closed_loop.config import EpisodeConfig
+from riskmap.contract import DT
 from riskmap.types import NDArrayF64
 
 KEEP = 11  # steps kept: the last one and the one 1 s (10 steps) before it

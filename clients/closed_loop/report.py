@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.closed_loop.config import DT
+from riskmap.contract import DT
 from riskmap.types import NDArrayF64
 
 

@@ -10,12 +10,12 @@ import numpy as np
 
 from clients.closed_loop.config import (
     DIVERGE_ROOM_M,
-    DT,
     HINT_FRAMES,
     HINT_MIN_SPEED,
     HISTORY,
     LANE_CROP_M,
 )
+from riskmap.contract import DT
 from riskmap.extract import extract_request
 from riskmap.scene import Lane, Scene, SceneMap, Tracks, TrafficLight
 from riskmap.sim.netmap import NetMap

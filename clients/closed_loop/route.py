@@ -49,7 +49,7 @@ def segment_crossings(
     return hit, forward @ r
 
 
-def _edge_of(lane_id: str) -> str:
+def edge_of(lane_id: str) -> str:
     return lane_id.rsplit("_", 1)[0]
 
 
@@ -59,13 +59,13 @@ def _lanes_by_edge(lanes: dict[str, Lane]) -> dict[str, list[str]]:
     on_edge: dict[str, list[str]] = {}
     for lid, ln in lanes.items():
         if not lid.startswith(":") and ln.lane_type == "vehicle":
-            on_edge.setdefault(_edge_of(lid), []).append(lid)
+            on_edge.setdefault(edge_of(lid), []).append(lid)
     for ids in on_edge.values():
         ids.sort(key=lambda lid: int(lid.rsplit("_", 1)[1]))
     return on_edge
 
 
-def _links(lanes: dict[str, Lane], lid: str, target: str | None) -> list[list[str]]:
+def lane_links(lanes: dict[str, Lane], lid: str, target: str | None) -> list[list[str]]:
     """Paths ``[internal lane ..., lane on target]`` from lane ``lid`` into edge ``target`` (into
     any normal lane where ``target`` is None), through up to 4 junction-internal ``:``-lanes."""
     out: list[list[str]] = []
@@ -78,7 +78,7 @@ def _links(lanes: dict[str, Lane], lid: str, target: str | None) -> list[list[st
             if nxt.startswith(":"):
                 if len(path) < 4:
                     stack.append((nxt, [*path, nxt]))
-            elif target is None or _edge_of(nxt) == target:
+            elif target is None or edge_of(nxt) == target:
                 out.append([*path, nxt])
     return out
 
@@ -103,7 +103,7 @@ def lane_chain(
             if i == n - 1:
                 reach[i][lid] = 0
                 continue
-            nxt = [p[-1] for p in _links(lanes, lid, edges[i + 1])]
+            nxt = [p[-1] for p in lane_links(lanes, lid, edges[i + 1])]
             reach[i][lid] = 1 + max((reach[i + 1].get(x, 0) for x in nxt), default=-1)
 
     def best_on(i: int, near: str | None) -> str | None:
@@ -123,10 +123,10 @@ def lane_chain(
         return [start_lane] if start_lane in lanes else []
     chain.append(cur)
     for i in range(n - 1):
-        paths = _links(lanes, cur, edges[i + 1])
+        paths = lane_links(lanes, cur, edges[i + 1])
         if not paths:  # a lane change is needed: switch to the best lane of this edge
             alt = best_on(i, cur)
-            paths = _links(lanes, alt, edges[i + 1]) if alt is not None else []
+            paths = lane_links(lanes, alt, edges[i + 1]) if alt is not None else []
             if alt is None or not paths:
                 break
             chain[-1] = alt
@@ -174,7 +174,7 @@ class RouteLanes:
                 if i == len(edges) - 1:
                     following.add(lid)
                     continue
-                paths = _links(lanes, lid, edges[i + 1])
+                paths = lane_links(lanes, lid, edges[i + 1])
                 if paths:
                     following.add(lid)
                     following.update(x for p in paths for x in p[:-1])
@@ -236,7 +236,7 @@ class RouteChain:
         )
 
 
-def _polygon_box(poly: NDArrayF64) -> NDArrayF64:
+def polygon_box(poly: NDArrayF64) -> NDArrayF64:
     """[x, y, yaw, length, width] of a rectangle given as 4 corners (4, 2) in order."""
     centre = poly.mean(axis=0)
     e1, e2 = poly[1] - poly[0], poly[2] - poly[1]

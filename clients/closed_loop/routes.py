@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.closed_loop.route import _links
+from clients.closed_loop.route import lane_links
 from riskmap.scene import Lane
 from riskmap.sim.netmap import NetMap
 
@@ -91,7 +91,7 @@ def vehicle_successors(lanes: dict[str, Lane]) -> dict[str, list[str]]:
         if lid.startswith(":") or ln.lane_type != "vehicle":
             continue
         edge = lid.rsplit("_", 1)[0]
-        for path in _links(lanes, lid, None):
+        for path in lane_links(lanes, lid, None):
             nxt = lanes[path[-1]]
             if nxt.lane_type == "vehicle":
                 out.setdefault(edge, set()).add(path[-1].rsplit("_", 1)[0])
@@ -174,5 +174,5 @@ def mark_lane_ok(routes: list[RouteDraw], lanes: dict[str, Lane], ego_lane: str)
             continue
         nxt = r.edges[1]
         if nxt not in cache:
-            cache[nxt] = bool(_links(lanes, ego_lane, nxt))
+            cache[nxt] = bool(lane_links(lanes, ego_lane, nxt))
         r.lane_ok = cache[nxt]

@@ -15,7 +15,6 @@ import numpy as np
 from clients.closed_loop.config import (
     BUFFER,
     DEFAULT_DURATION_S,
-    DT,
     EGO_CANDIDATES,
     EGO_ENOUGH,
     EGO_SEED_TAG,
@@ -27,7 +26,7 @@ from clients.closed_loop.config import (
     EpisodeSetupError,
     route_ordinal,
 )
-from clients.closed_loop.route import RouteChain, RouteLanes, _edge_of, lane_chain
+from clients.closed_loop.route import RouteChain, RouteLanes, edge_of, lane_chain
 from clients.closed_loop.routes import (
     RouteDraw,
     enumerate_routes,
@@ -37,6 +36,7 @@ from clients.closed_loop.routes import (
     vehicle_successors,
 )
 from clients.closed_loop.tracker import Tracker
+from riskmap.contract import DT
 from riskmap.geometry.polyline import project_points
 from riskmap.scene import Lane, StaticObstacle
 from riskmap.sim._tools import import_libsumo
@@ -255,7 +255,7 @@ class _WorldMixin:
         self.chain = RouteChain.build(self.lanes, ids)
         self.route_lanes = RouteLanes.build(self.lanes, self.route_edges)
         self.edge_end = {
-            _edge_of(lid): float(end)
+            edge_of(lid): float(end)
             for lid, end in zip(self.chain.lane_ids, self.chain.lane_end, strict=True)
             if not lid.startswith(":")
         }
@@ -271,7 +271,7 @@ class _WorldMixin:
         self.signal_of_lane = {g.lane_id: g for g in self.signals}
         by_edge: dict[str, list[SignalGroup]] = {}
         for g in self.signals:
-            by_edge.setdefault(_edge_of(g.lane_id), []).append(g)
+            by_edge.setdefault(edge_of(g.lane_id), []).append(g)
         self.route_signals = [(e, by_edge[e]) for e in self.route_edges if e in by_edge]
         corners = [ob.polygon for ob in self.parked_boxes]
         r.parked_near_route = sum(

@@ -15,7 +15,7 @@ import pytest
 from clients.closed_loop import EpisodeConfig, run_episodes
 from clients.closed_loop.config import route_ordinal
 from clients.closed_loop.episode import request_trace
-from clients.closed_loop.route import _links
+from clients.closed_loop.route import lane_links
 from clients.closed_loop.routes import route_target
 from riskmap.sim.netmap import read_net_map
 from riskmap.sim.turnlanes import TurnLaneConfig, make_turn_lane_network
@@ -48,7 +48,7 @@ def test_turn_lane_junction_has_dedicated_lanes_and_a_protected_left(tmp_path: P
             lane = lanes[f"{pocket}_{index}"]
             exits = {  # through the junction lanes into the exit edges
                 nm.turns[(pocket, path[-1].rsplit("_", 1)[0])].direction
-                for path in _links(lanes, lane.id, None)
+                for path in lane_links(lanes, lane.id, None)
             }
             assert exits == dirs, (pocket, index, exits)
         # two lanes before the pocket fan out into four, nothing merges

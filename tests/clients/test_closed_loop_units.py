@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from clients.closed_loop.checks import STUCK_STEPS, _CheckMixin, corridor_boxes
-from clients.closed_loop.config import DT, STUCK_S, EpisodeConfig, EpisodeResult
+from clients.closed_loop.config import STUCK_S, EpisodeConfig, EpisodeResult
 from clients.closed_loop.drivers import Order, relative_pose, tracking_step
 from clients.closed_loop.estimation import LAG, EgoEstimator, Estimation
 from clients.closed_loop.failures import rerun_command
@@ -27,6 +27,7 @@ from clients.closed_loop.routes import (
     route_tier,
 )
 from clients.closed_loop.tracker import Tracker
+from riskmap.contract import DT
 from riskmap.kinematic import MAX_CURVATURE
 from riskmap.scene import Lane
 
