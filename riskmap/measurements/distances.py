@@ -268,8 +268,9 @@ def _active_lines(
     continues the bar, :func:`_open_ends`); lines behind the front, turned more than 60 degrees
     from facing it, of zero length, or that neither a route line nor a lane the ego is in
     crosses (extended by ``STOP_LINE_MARGIN`` at each end; the route lines by
-    ``ROUTE_EXTEND_M`` beyond their ends; :func:`_route_segments`) are left out. The last rule
-    keeps the stop line of an oncoming lane beside the ego's exit from binding: turning right
+    ``ROUTE_EXTEND_M`` beyond their ends; :func:`_route_segments`) count only within their own
+    span (margins 0: the ego's front itself must cross them). The last rule keeps the stop line
+    of an oncoming lane beside the ego's exit from binding: turning right
     mid-junction 0.35 rad off its exit, the ego saw that line "facing" it, its extended end
     reached the exit lane, and the ego stood in the junction until a car hit it (closed loop,
     ``generated`` seed 89). The lanes the ego is in count as well as the route lines: with the
@@ -298,7 +299,12 @@ def _active_lines(
         if side0 < (-PAST_LINE_HOLD_M if ctx.ego_speed < STOP_HOLD_SPEED else 0.0):
             continue  # the ego's front is already past it: a line behind never binds
         if not _crosses_segments(a_pt - STOP_LINE_MARGIN * u, b_pt + STOP_LINE_MARGIN * u, rp, rq):
-            continue  # no route line passes it: another lane's line
+            # another lane's line: it counts only where the front itself comes within its span
+            # (no extension), so that a lane change across it on red is held at it (a straight
+            # lane's red line crossed merging into the turn lane at the line, closed loop
+            # ``turns`` seed 11), while a line beside the ego's path never reaches it
+            out.append((a_pt, u, nrm, length, int(state), side0, 0.0, 0.0))
+            continue
         others = np.delete(ctx.stop_lines, k, axis=0)
         open_lo, open_hi = _open_ends(a_pt, u, length, others, wide)
         m_lo = wide if open_lo else STOP_LINE_MARGIN

@@ -418,6 +418,41 @@ def test_the_red_line_of_the_lane_the_ego_is_in_binds_off_its_route_line() -> No
     assert bool(crosses[0])
 
 
+@pytest.mark.parametrize(("lane1_state", "binds"), [("red", True), ("green", False)])
+def test_a_lane_change_across_another_lanes_red_line_is_held_at_it(
+    lane1_state: str, binds: bool
+) -> None:
+    """The ego in lane 0, its route line lane 2 (the turn lane two lanes over), lights per lane:
+    its own and the route's green, lane 1's red. A sample merging across lane 1 at the line
+    crosses lane 1's red line within its span: it binds there although neither a route line nor
+    the ego's lane crosses it (the ego crossed a straight lane's red line merging into the turn
+    pocket at the line; closed loop, ``turns`` seed 11). Green, the same sample may go; and a
+    sample staying in lane 0 never meets lane 1's line (no extension over the lane beside)."""
+    doc = straight_road(lanes=3, ego_lane=0, ego_speed=6.0)
+    lanes = {r["id"]: r for r in doc["map"]["route"]} | {r["id"]: r for r in doc["map"]["lanes"]}
+    doc["map"]["route"] = [dict(lanes["lane2"], speed_limit=13.9)]
+    doc["map"]["lanes"] = [{"id": k, "centerline": lanes[k]["centerline"]} for k in ("lane1",)]
+    x_line, w = 14.4, 3.5
+    doc["map"]["traffic_lights"] = [
+        {"id": f"L{i}", "stop_line": [[x_line, i * w - w / 2], [x_line, i * w + w / 2]],
+         "state": state}
+        for i, state in enumerate(("green", lane1_state, "green"))
+    ]  # fmt: skip
+    ctx = DrivingContext.from_request(doc)
+    t = np.arange(1, 31) * 0.1
+    x = 6.0 * t
+    y = 2 * w * np.clip((x - 2.0) / 20.0, 0.0, 1.0)  # (30,) from lane 0 to lane 2 over 20 m
+    merge = np.stack((x, y), axis=-1)[None]  # front at the line: y about 3.5 (lane 1)
+    yaw = np.full((1, 30), np.arctan2(2 * w, 20.0))
+    stay = np.stack((x, np.zeros(30)), axis=-1)[None]
+    speed = np.full((1, 30), 6.0)
+    _, crosses = light_distance(ctx, np.concatenate((merge, stay)),
+                                np.concatenate((yaw, np.zeros((1, 30)))),
+                                np.concatenate((speed, speed)))  # fmt: skip
+    assert bool(crosses[0]) is binds
+    assert not bool(crosses[1])
+
+
 @pytest.mark.parametrize("past", [0.05, 0.3])
 def test_a_slow_ego_just_past_a_red_line_holds(past: float) -> None:
     """Creeping at 0.3 m/s with its front ``past`` m over a red line (a creep, or position
