@@ -35,10 +35,10 @@ import orjson
 
 from clients.client import DEFAULT_URL, ENCODINGS, PlanClient, RetryEvent
 from clients.results import (
+    PlanAnswer,
     PlanClientError,
     PlanError,
     PlanRejectedError,
-    PlanResult,
 )
 
 PROG = "riskmap-client"
@@ -97,7 +97,7 @@ def _client(args: argparse.Namespace, retries: int | None = None) -> PlanClient:
 # ---------------------------------------------------------------------------------------------
 # plan
 # ---------------------------------------------------------------------------------------------
-def format_plan(result: PlanResult) -> str:
+def format_plan(result: PlanAnswer) -> str:
     """The summary ``riskmap-client plan`` prints."""
     lines = [
         f"status {result.status}  request_id {result.request_id}  model {result.model.name} "

@@ -48,10 +48,10 @@ from clients.encoding import (
     parse_retry_after,
 )
 from clients.results import (
+    PlanAnswer,
     PlanClientError,
     PlanConnectionError,
     PlanResponseError,
-    PlanResult,
     ReadyStatus,
 )
 from clients.retry import (
@@ -146,7 +146,7 @@ class _Base:
         )
 
     @staticmethod
-    def _plan_result(resp: httpx.Response, state: Attempts) -> PlanResult:
+    def _plan_result(resp: httpx.Response, state: Attempts) -> PlanAnswer:
         latency_ms, elapsed_ms = state.ms()
         if resp.status_code != 200:
             raise error_from_response(resp, state.attempts, state.request_id)
@@ -160,7 +160,7 @@ class _Base:
                 request_id=state.request_id,
             ) from None
         try:
-            return PlanResult.from_document(
+            return PlanAnswer.from_document(
                 doc,
                 attempts=state.attempts,
                 latency_ms=latency_ms,
@@ -304,7 +304,7 @@ class PlanClient(_Base):
         retries: int | None = None,
         timeout: float | httpx.Timeout | Literal["default"] | None = "default",
         path: str = PLAN_PATH,
-    ) -> PlanResult:
+    ) -> PlanAnswer:
         """``POST /v1/plan`` one request and return the parsed plan.
 
         Args:
@@ -317,7 +317,7 @@ class PlanClient(_Base):
             path: ``/v1/plan`` (or its alias ``/plan``).
 
         Returns:
-            :class:`PlanResult`: ``trajectory`` (30, 6); for ``summary``/``full``
+            :class:`PlanAnswer`: ``trajectory`` (30, 6); for ``summary``/``full``
             ``samples`` with (S,) arrays; for ``full`` also ``points`` (S, 30, 2) and
             ``point_risk`` (S, 30).
 
@@ -462,7 +462,7 @@ class AsyncPlanClient(_Base):
         retries: int | None = None,
         timeout: float | httpx.Timeout | Literal["default"] | None = "default",
         path: str = PLAN_PATH,
-    ) -> PlanResult:
+    ) -> PlanAnswer:
         """``POST /v1/plan``; see :meth:`PlanClient.plan` (same arguments, results, errors)."""
         opts = {
             "return_": return_,

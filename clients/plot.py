@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.results import PlanResult
+from clients.results import PlanAnswer
 from riskmap.geometry.polygon import box_corners
 from riskmap.types import NDArrayF64
 
@@ -193,7 +193,7 @@ def _draw_trajectory(ax: Any, traj: NDArrayF64, label: str = "chosen trajectory"
 
 def draw_risk_map(
     request: Mapping[str, Any],
-    result: PlanResult,
+    result: PlanAnswer,
     path: str | Path,
     *,
     title: str | None = None,

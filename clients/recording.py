@@ -38,7 +38,7 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from foxglove.messages import FrameTransform, Grid, SceneUpdate
 
 from clients import recording_scene as scene
-from clients.results import PlanResult
+from clients.results import PlanAnswer
 from riskmap.contract import TIMING_KEYS, ErrorResponse, PlanRequest, PlanResponse
 
 # what a recorded cycle must ask the service for: every sample's points and per-point risk
@@ -226,7 +226,7 @@ class Recorder:
         self,
         scene_time: float,
         request: Mapping[str, Any],
-        response: Mapping[str, Any] | PlanResult | None,
+        response: Mapping[str, Any] | PlanAnswer | None,
         *,
         latency_ms: float | None = None,
         error: Mapping[str, Any] | None = None,
@@ -239,7 +239,7 @@ class Recorder:
                 log time of all its messages and the timestamp in their headers.
             request: the plan-v1 document as sent (map frame). For the samples, the risk map
                 and the predictions it must have asked for :data:`RECORD_OPTIONS`.
-            response: the decoded answer (a ``PlanResult``, whose parsed arrays are used, or
+            response: the decoded answer (a ``PlanAnswer``, whose parsed arrays are used, or
                 its ``document``), or None where the cycle failed; then ``error`` (e.g.
                 ``{"status": 503, "detail": "..."}``) is recorded on ``/plan/response`` and
                 ``/plan/timings``. Neither (None and no ``error``): a cycle that asked for no
@@ -258,8 +258,8 @@ class Recorder:
                 f"{self._last_ns / 1e9} s (one recording per episode)"
             )
         t = scene_time
-        parsed = response.samples if isinstance(response, PlanResult) else None
-        if isinstance(response, PlanResult):
+        parsed = response.samples if isinstance(response, PlanAnswer) else None
+        if isinstance(response, PlanAnswer):
             response = response.document
         builders: list[tuple[str, Callable[[], bytes]]] = [
             ("/tf", lambda: scene.frame_transform(t, request)),

@@ -43,10 +43,10 @@ import numpy as np
 from clients.client import PlanClient
 from clients.load import latency_stats
 from clients.results import (
+    PlanAnswer,
     PlanClientError,
     PlanError,
     PlanResponseError,
-    PlanResult,
     PlanTimeoutError,
 )
 from riskmap.extract import extract_request, extract_truth, frames_with_history
@@ -122,7 +122,7 @@ def _pad_lines(lines: list[Any]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def frame_metrics(
-    scene: Scene, k: int, request: dict[str, Any], result: PlanResult
+    scene: Scene, k: int, request: dict[str, Any], result: PlanAnswer
 ) -> dict[str, float] | None:
     """Open-loop metrics of one plan (map frame) against the log after frame ``k``; None where
     the log has no future step within the plan's horizon. Keys: :data:`METRIC_KEYS` (m, s,
@@ -255,7 +255,7 @@ def replay(
             "t_s": round(float(scene.timestamps[k]), 3),
         }
         t_send = time.perf_counter()
-        result: PlanResult | None = None
+        result: PlanAnswer | None = None
         try:
             result = client.plan(request)
         except PlanError as exc:

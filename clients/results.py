@@ -1,6 +1,6 @@
 """Typed results and errors of the plan-v1 client (``../shared/api/plan-v1.md``, ``docs/api.md``).
 
-A successful ``POST /v1/plan`` becomes a :class:`PlanResult` whose arrays are numpy (float64,
+A successful ``POST /v1/plan`` becomes a :class:`PlanAnswer` whose arrays are numpy (float64,
 the response's own frame: the map frame unless the request asked ``options.output_frame`` =
 ``"ego"``). Units: metres, seconds, radians, m/s, m/s^2; yaw counter-clockwise from +x.
 
@@ -36,12 +36,12 @@ __all__ = [
     "InvalidRequestError",
     "NotFoundError",
     "PayloadTooLargeError",
+    "PlanAnswer",
     "PlanClientError",
     "PlanConnectionError",
     "PlanError",
     "PlanRejectedError",
     "PlanResponseError",
-    "PlanResult",
     "PlanServerError",
     "PlanTimeoutError",
     "ReadyStatus",
@@ -325,7 +325,7 @@ class Samples:
 
 
 @dataclass(frozen=True)
-class PlanResult:
+class PlanAnswer:
     """One successful plan (HTTP 200), parsed from the plan-v1 response document.
 
     Attributes:
@@ -460,7 +460,7 @@ class PlanResult:
         elapsed_ms: float = 0.0,
         encoding: str = "json",
         server_timing: str | None = None,
-    ) -> PlanResult:
+    ) -> PlanAnswer:
         """Parse a decoded plan-v1 response document (raises :class:`PlanResponseError` with
         the first field that is missing or has the wrong shape)."""
         if not isinstance(doc, Mapping):
@@ -515,6 +515,10 @@ class PlanResult:
             "timing_ms": self.timing_ms,
         }
         return out
+
+
+# the name before riskmap.planner.PlanResult (the planner's own outcome) shared it
+PlanResult = PlanAnswer
 
 
 @dataclass(frozen=True)

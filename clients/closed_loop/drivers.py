@@ -19,7 +19,7 @@ from riskmap.kinematic import tracking_move
 from riskmap.types import NDArrayF64
 
 if TYPE_CHECKING:
-    from clients.results import PlanResult
+    from clients.results import PlanAnswer
 
 
 @dataclass(frozen=True)
@@ -47,7 +47,7 @@ class Driver(Protocol):
     request: dict[str, Any] | None  # the request of the last row (None: none was built)
     plan: NDArrayF64 | None  # the trajectory (T, 6) that row came from (None: none)
     # the last row's plan, for a recording (all None where the row asked for no plan):
-    answer: PlanResult | None  # the service's answer to ``request`` (None: none or it failed)
+    answer: PlanAnswer | None  # the service's answer to ``request`` (None: none or it failed)
     failure: dict[str, Any] | None  # ``{"status", "detail"}`` where the plan failed
     latency_ms: float | None  # the client's round trip of ``answer``
     build_ms: float | None  # building ``request`` from SUMO's state
@@ -70,7 +70,7 @@ class SumoDriver:
     def __init__(self) -> None:
         self.request: dict[str, Any] | None = None
         self.plan: NDArrayF64 | None = None
-        self.answer: PlanResult | None = None
+        self.answer: PlanAnswer | None = None
         self.failure: dict[str, Any] | None = None
         self.latency_ms: float | None = None
         self.build_ms: float | None = None
@@ -137,7 +137,7 @@ class ServiceDriver:
         self.request: dict[str, Any] | None = None
         self.plan: NDArrayF64 | None = None
         self.plan_age = 0
-        self.answer: PlanResult | None = None
+        self.answer: PlanAnswer | None = None
         self.failure: dict[str, Any] | None = None
         self.latency_ms: float | None = None
         self.build_ms: float | None = None
