@@ -63,8 +63,6 @@ from clients.retry import (
 from riskmap.contract import ModelInfo, PlanRequest
 
 Encoding = Literal["json", "msgpack"]
-
-
 __all__ = [
     "DEFAULT_URL",
     "ENCODINGS",

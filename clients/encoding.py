@@ -23,14 +23,8 @@ from clients.results import (
 from riskmap.contract import PlanRequest
 
 DEFAULT_URL = "http://127.0.0.1:8000"
-
-
 PLAN_PATH = "/v1/plan"
-
-
 ENCODINGS: tuple[str, ...] = ("json", "msgpack")
-
-
 MEDIA_TYPES: dict[str, str] = {"json": "application/json", "msgpack": "application/msgpack"}
 
 

@@ -21,8 +21,6 @@ from clients.results import (
 )
 
 RETRY_STATUSES = frozenset({503})
-
-
 # transport failures worth another try; anything else (an unsupported URL scheme, a local
 # protocol error) is a bug of the caller and raised at once
 RETRYABLE_ERRORS: tuple[type[Exception], ...] = (

@@ -24,8 +24,6 @@ from riskmap.contract import AGENT_TYPES, LIGHT_STATES, AgentType, LightState
 from riskmap.geometry.polygon import box_corners, pad_polygons, signed_distance
 
 HISTORY_SLICES_S: tuple[float, ...] = (0.0, -0.5, -1.0, -1.5)
-
-
 LIGHT_CHANNELS: dict[int, str] = {
     LIGHT_STATES.index(LightState.red): "stop_red",
     LIGHT_STATES.index(LightState.yellow): "stop_yellow",

@@ -13,11 +13,7 @@ from riskmap.contract import DT, TRAJECTORY_STEPS
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
 HORIZON_S = 3.0
-
-
 STEPS = TRAJECTORY_STEPS
-
-
 T_GRID: NDArrayF64 = np.round(np.arange(STEPS + 1) * DT, 10)  # (31,)
 
 

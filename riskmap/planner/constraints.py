@@ -15,16 +15,10 @@ from riskmap.measurements import Measurements
 from riskmap.types import NDArrayBool
 
 P_COL_MAX = 0.5  # samples whose collision probability exceeds this at any step are excluded
-
-
 MAX_EXCESS = 0.5  # a sample over a kinematic limit by more than 50 % is never chosen
-
-
 # a stop may end on a reference line whose start offset is at most this much more than the
 # nearest line's (m): a stop is planned in the lane the ego is in, not into the next one
 LANE_CHANGE_STOP_M = 1.0
-
-
 STANDSTILL_MPS = 0.1  # a sample ending slower than this ends at standstill
 
 

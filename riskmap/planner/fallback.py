@@ -16,11 +16,7 @@ from riskmap.measurements import D_TL_NONE, Measurements
 from riskmap.types import NDArrayF64
 
 FALLBACK_DECEL = 3.0  # m/s^2, comfortable stop
-
-
 EMERGENCY_DECEL = 8.0  # m/s^2, the fallback's hardest braking (a hazard nearer than a comfy stop)
-
-
 STOP_MARGIN_M = 1.0  # m left before a hazard by the fallback stop
 
 

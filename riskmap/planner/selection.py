@@ -150,8 +150,6 @@ def _costs_of(
 
 
 LAZY_FIRST_BATCH = 16  # samples integrated in the lazy selection's first round
-
-
 LAZY_GROWTH = 1.5  # each later round integrates this many times as many
 
 

@@ -19,8 +19,6 @@ from riskmap.situation import CURVE_LATERAL_ACCEL
 from riskmap.types import NDArrayF64
 
 CURVE_PREVIEW_DECEL = 2.0  # m/s^2: the target speed falls towards a curve ahead at this rate
-
-
 # the curve target never asks for less than a turning speed (16 km/h): at 2.5 m/s^2 a 6 m
 # junction turn asked for 3.3 m/s, the ego came into it below the low-speed lattice's 3 m/s,
 # whose paths there ran wide of the turning line, and it stood mid-turn (generated seed 89)

@@ -16,23 +16,11 @@ from riskmap.sim.netmap import NetMap
 from riskmap.types import NDArrayBool, NDArrayF64, NDArrayInt
 
 JUMP_M = 5.0  # m in one step: a track jumping further starts a new run (teleport)
-
-
 INVALID_XY = 1e7  # |coordinate| above this is SUMO's INVALID_DOUBLE_VALUE
-
-
 VEHICLE = AGENT_TYPES.index("vehicle")
-
-
 PEDESTRIAN = AGENT_TYPES.index("pedestrian")
-
-
 CYCLIST = AGENT_TYPES.index("cyclist")
-
-
 RED, YELLOW, GREEN, UNKNOWN = (LIGHT_STATES.index(s) for s in ("red", "yellow", "green", "unknown"))
-
-
 VCLASS_TYPE: dict[str, int] = {
     "bicycle": CYCLIST,
     "motorcycle": CYCLIST,

@@ -80,14 +80,8 @@ from riskmap.sim.network import NetworkConfig, make_network
 from riskmap.sim.traffic import PARKED, TrafficMix, choose_parking, make_trips
 
 PRE_ROLL_S = 3.0  # s recorded before the first frame: path history for the rear, smoothing
-
-
 MAX_VEHICLES_FACTOR = 1.25  # SUMO's --max-num-vehicles: this x the target (+ parked cars)
-
-
 MAX_DEPART_DELAY_S = 20.0  # s a held-back insertion may wait before it is dropped
-
-
 _SIMULATIONS_IN_PROCESS = 0
 
 
