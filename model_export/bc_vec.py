@@ -46,6 +46,7 @@ import dataclasses
 import json
 import math
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -358,24 +359,68 @@ def evaluate(
     """Mean ``loss``, ``reg``, ``ce``, ``ade`` (top-scored mode), ``min_ade`` and ``jerk``
     (m/s^3, :func:`riskmap.metrics.jerk_from_positions` of the top-scored mode, the metric of
     Table I) on a split."""
-    from riskmap.metrics import jerk_from_positions
-
     model.eval()
     n = len(demo)
-    sums = dict.fromkeys(("loss", "reg", "ce", "ade", "min_ade", "jerk"), 0.0)
     with torch.no_grad():
-        for i in range(0, n, batch):
-            xb = {k: v[i : i + batch] for k, v in x.items()}
-            out = _forward(model, xb)
-            ls = wta_losses(out, demo[i : i + batch], score_weight)
-            m = len(xb["context"])
-            for k in ("loss", "reg", "ce"):
-                sums[k] += float(ls[k]) * m
-            sums["ade"] += float(ls["ade_top"].sum())
-            sums["min_ade"] += float(ls["ade_min"].sum())
-            top = out["xy"][torch.arange(m), out["logits"].argmax(-1)].double().numpy()
-            sums["jerk"] += float(jerk_from_positions(top).mean(-1).sum())
+        return wta_eval(
+            (
+                (_forward(model, {k: v[i : i + batch] for k, v in x.items()}), demo[i : i + batch])
+                for i in range(0, n, batch)
+            ),
+            n,
+            score_weight,
+        )
+
+
+def wta_eval(
+    batches: Iterable[tuple[dict[str, Tensor], Tensor]], n: int, score_weight: float
+) -> dict[str, float]:
+    """Mean ``loss``, ``reg``, ``ce``, ``ade`` (top-scored mode), ``min_ade`` and ``jerk``
+    (m/s^3, :func:`riskmap.metrics.jerk_from_positions` of the top-scored mode) over ``n``
+    windows given as batches of (a multi-modal network's output, the demonstrations (B, 30, 2)
+    m): the evaluation of BC-Vec and ChauffeurNet (raster) alike."""
+    from riskmap.metrics import jerk_from_positions
+
+    sums = dict.fromkeys(("loss", "reg", "ce", "ade", "min_ade", "jerk"), 0.0)
+    for out, demo in batches:
+        ls = wta_losses(out, demo, score_weight)
+        m = len(demo)
+        for k in ("loss", "reg", "ce"):
+            sums[k] += float(ls[k]) * m
+        sums["ade"] += float(ls["ade_top"].sum())
+        sums["min_ade"] += float(ls["ade_min"].sum())
+        top = out["xy"][torch.arange(m), out["logits"].argmax(-1)].double().numpy()
+        sums["jerk"] += float(jerk_from_positions(top).mean(-1).sum())
     return {k: v / n for k, v in sums.items()}
+
+
+def warmup_cosine(step: int, lr: float, warm: int, total: int) -> float:
+    """The learning rate at optimiser step ``step``: linear warm-up over ``warm`` steps to
+    ``lr``, then a cosine to 0 at ``total``."""
+    if step < warm:
+        return lr * (step + 1) / warm
+    return lr * 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, total - warm)))
+
+
+def optimizer_step(model: nn.Module, opt: torch.optim.Optimizer, loss: Tensor, lr: float) -> None:
+    """One AdamW step of the imitation baselines at learning rate ``lr``, gradients clipped to
+    norm 5."""
+    for g in opt.param_groups:
+        g["lr"] = lr
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    opt.step()
+
+
+def epoch_row(
+    epoch: int, time_s: float, train_loss: float, train_reg: float, v: dict[str, float]
+) -> dict[str, Any]:
+    """One row of ``metrics.csv``: the epoch, the train losses and :func:`wta_eval` on val."""
+    return {"epoch": epoch, "time_s": round(time_s, 2),
+            "train_loss": train_loss, "train_reg": train_reg,
+            "val_loss": v["loss"], "val_reg": v["reg"], "val_ce": v["ce"],
+            "val_ade": v["ade"], "val_min_ade": v["min_ade"], "val_jerk": v["jerk"]}  # fmt: skip
 
 
 def fit(
@@ -401,22 +446,13 @@ def fit(
     steps_per_epoch = math.ceil(n / cfg.batch_size)
     total, warm = cfg.epochs * steps_per_epoch, cfg.warmup_epochs * steps_per_epoch
 
-    def lr_at(step: int) -> float:
-        if step < warm:
-            return cfg.lr * (step + 1) / warm
-        return cfg.lr * 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, total - warm)))
-
     gen = torch.Generator().manual_seed(cfg.seed)
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
 
     def record(epoch: int, train_loss: float, train_reg: float) -> None:
         v = evaluate(model, xv, dv, cfg.score_weight)
-        rows.append({"epoch": epoch, "time_s": round(time.perf_counter() - t0, 2),
-                     "train_loss": train_loss, "train_reg": train_reg,
-                     "val_loss": v["loss"], "val_reg": v["reg"], "val_ce": v["ce"],
-                     "val_ade": v["ade"], "val_min_ade": v["min_ade"],
-                     "val_jerk": v["jerk"]})  # fmt: skip
+        rows.append(epoch_row(epoch, time.perf_counter() - t0, train_loss, train_reg, v))
 
     init = evaluate(model, xt, dt_, cfg.score_weight)
     record(0, init["loss"], init["reg"])
@@ -435,12 +471,7 @@ def fit(
             use_p = torch.rand(len(idx), 1, generator=gen) < cfg.perturb
             ctx = torch.where(use_p, ctx_p[idx], xb["context"])
             ls = wta_losses(_forward(model, xb, ctx), dt_[idx], cfg.score_weight)
-            for g in opt.param_groups:
-                g["lr"] = lr_at(step)
-            opt.zero_grad(set_to_none=True)
-            ls["loss"].backward()
-            nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
+            optimizer_step(model, opt, ls["loss"], warmup_cosine(step, cfg.lr, warm, total))
             step += 1
             s_loss += float(ls["loss"].detach()) * len(idx)
             s_reg += float(ls["reg"].detach()) * len(idx)
@@ -499,6 +530,30 @@ def plot_curves(rows: list[dict[str, Any]], path: Path, title: str = "BC-Vec") -
     plt.close(fig)
 
 
+def write_run_files(
+    rows: list[dict[str, Any]], out: Path, title: str, figure: str | None
+) -> dict[str, Any]:
+    """``metrics.csv``, ``metrics.json`` and ``curves.png`` of a run's :func:`epoch_row` rows in
+    ``out`` (and the curves at ``figure`` too, where given); returns the best epoch's figures
+    and the untrained model's validation ADE, the head of the run's summary."""
+    with (out / "metrics.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (out / "metrics.json").write_text(json.dumps(rows, indent=1) + "\n")
+    plot_curves(rows, out / "curves.png", title=title)
+    if figure:
+        plot_curves(rows, Path(figure), title=title)
+    best = min(rows, key=lambda r: r["val_ade"])
+    return {
+        "best_val_ade": best["val_ade"],
+        "best_val_min_ade": best["val_min_ade"],
+        "best_epoch": best["epoch"],
+        "best_val_jerk": best["val_jerk"],
+        "untrained_val_ade": rows[0]["val_ade"],
+    }
+
+
 def train_bc_vec(cfg: BCVecTrainConfig) -> dict[str, Any]:
     """``riskmap-train bc``: load the train / val arrays, :func:`fit`, write the run files;
     returns the summary."""
@@ -511,21 +566,8 @@ def train_bc_vec(cfg: BCVecTrainConfig) -> dict[str, Any]:
     model, rows = fit(cfg, train, val, out)
     if not (out / "bc.pt").exists():  # no epoch beat the untrained model
         save_checkpoint(model, out / "bc.pt", cfg, 0, rows[0]["val_ade"])
-    with (out / "metrics.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    (out / "metrics.json").write_text(json.dumps(rows, indent=1) + "\n")
-    plot_curves(rows, out / "curves.png")
-    if cfg.figure:
-        plot_curves(rows, Path(cfg.figure))
-    best = min(rows, key=lambda r: r["val_ade"])
     summary = {
-        "best_val_ade": best["val_ade"],
-        "best_val_min_ade": best["val_min_ade"],
-        "best_epoch": best["epoch"],
-        "best_val_jerk": best["val_jerk"],
-        "untrained_val_ade": rows[0]["val_ade"],
+        **write_run_files(rows, out, "BC-Vec", cfg.figure),
         "epochs": cfg.epochs,
         "train_windows": len(train["demo_xy"]),
         "val_windows": len(val["demo_xy"]),

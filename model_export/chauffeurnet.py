@@ -61,7 +61,6 @@ perturbed ego history).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
@@ -77,9 +76,13 @@ from torch import Tensor, nn
 from model_export.bc_vec import (
     DT,
     HORIZON,
+    epoch_row,
     load_arrays,
-    plot_curves,
+    optimizer_step,
     time_basis,
+    warmup_cosine,
+    write_run_files,
+    wta_eval,
     wta_losses,
 )
 from model_export.raster import (
@@ -284,23 +287,17 @@ def evaluate(
 ) -> dict[str, float]:  # fmt: skip
     """Mean ``loss``, ``reg``, ``ce``, ``ade`` (top-scored mode), ``min_ade`` and ``jerk``
     (m/s^3, :func:`riskmap.metrics.jerk_from_positions` of the top mode) on a split."""
-    from riskmap.metrics import jerk_from_positions
-
     model.eval()
     n = len(demo)
-    sums = dict.fromkeys(("loss", "reg", "ce", "ade", "min_ade", "jerk"), 0.0)
     with torch.no_grad():
-        for i in range(0, n, batch):
-            rows = np.arange(i, min(i + batch, n))
-            out = model(batch_rasters(packed, rows, model.cfg.width), state[rows])
-            ls = wta_losses(out, demo[rows], score_weight)
-            for k in ("loss", "reg", "ce"):
-                sums[k] += float(ls[k]) * len(rows)
-            sums["ade"] += float(ls["ade_top"].sum())
-            sums["min_ade"] += float(ls["ade_min"].sum())
-            top = out["xy"][torch.arange(len(rows)), out["logits"].argmax(-1)].double().numpy()
-            sums["jerk"] += float(jerk_from_positions(top).mean(-1).sum())
-    return {k: v / n for k, v in sums.items()}
+        return wta_eval(
+            (
+                (model(batch_rasters(packed, rows, model.cfg.width), state[rows]), demo[rows])
+                for rows in (np.arange(i, min(i + batch, n)) for i in range(0, n, batch))
+            ),
+            n,
+            score_weight,
+        )
 
 
 def fit(
@@ -325,22 +322,13 @@ def fit(
     steps_per_epoch = math.ceil(n / cfg.batch_size)
     total, warm = cfg.epochs * steps_per_epoch, cfg.warmup_epochs * steps_per_epoch
 
-    def lr_at(step: int) -> float:
-        if step < warm:
-            return cfg.lr * (step + 1) / warm
-        return cfg.lr * 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, total - warm)))
-
     gen = torch.Generator().manual_seed(cfg.seed)
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
 
     def record(epoch: int, train_loss: float, train_reg: float) -> None:
         v = evaluate(model, pv, sv, dv, cfg.score_weight)
-        rows.append({"epoch": epoch, "time_s": round(time.perf_counter() - t0, 2),
-                     "train_loss": train_loss, "train_reg": train_reg,
-                     "val_loss": v["loss"], "val_reg": v["reg"], "val_ce": v["ce"],
-                     "val_ade": v["ade"], "val_min_ade": v["min_ade"],
-                     "val_jerk": v["jerk"]})  # fmt: skip
+        rows.append(epoch_row(epoch, time.perf_counter() - t0, train_loss, train_reg, v))
 
     head = np.arange(min(n, 1024))  # the untrained model's train loss on a slice
     init = evaluate(model, pt[head], st[head], dt_[head], cfg.score_weight)
@@ -356,12 +344,7 @@ def fit(
             idx = np.sort(perm[i : i + cfg.batch_size])
             out = model(batch_rasters(pt, idx, cfg.model.width), st[idx])
             ls = wta_losses(out, dt_[idx], cfg.score_weight)
-            for g in opt.param_groups:
-                g["lr"] = lr_at(step)
-            opt.zero_grad(set_to_none=True)
-            ls["loss"].backward()
-            nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
+            optimizer_step(model, opt, ls["loss"], warmup_cosine(step, cfg.lr, warm, total))
             step += 1
             s_loss += float(ls["loss"].detach()) * len(idx)
             s_reg += float(ls["reg"].detach()) * len(idx)
@@ -442,21 +425,8 @@ def train_chauffeurnet(cfg: ChauffeurNetTrainConfig) -> dict[str, Any]:
     model, rows = fit(cfg, splits["train"], splits["val"], out)
     if not (out / "chauffeurnet.pt").exists():
         save_checkpoint(model, out / "chauffeurnet.pt", cfg, 0, rows[0]["val_ade"])
-    with (out / "metrics.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    (out / "metrics.json").write_text(json.dumps(rows, indent=1) + "\n")
-    plot_curves(rows, out / "curves.png", title="ChauffeurNet (raster)")
-    if cfg.figure:
-        plot_curves(rows, Path(cfg.figure), title="ChauffeurNet (raster)")
-    best = min(rows, key=lambda r: r["val_ade"])
     summary = {
-        "best_val_ade": best["val_ade"],
-        "best_val_min_ade": best["val_min_ade"],
-        "best_epoch": best["epoch"],
-        "best_val_jerk": best["val_jerk"],
-        "untrained_val_ade": rows[0]["val_ade"],
+        **write_run_files(rows, out, "ChauffeurNet (raster)", cfg.figure),
         "epochs": cfg.epochs,
         "train_windows": len(splits["train"][1]["index"]),
         "val_windows": len(splits["val"][1]["index"]),
