@@ -26,6 +26,7 @@ from riskmap.contract import TIMING_STAGES, PlanRequest
 from riskmap.cost import CostParams
 from riskmap.errors import MalformedBodyError, RequestError
 from riskmap.planner import run_cycle, stage_ms
+from riskmap.planner.cycle import SampleFn
 from riskmap.prediction import Prediction
 from riskmap.synthetic import LANE_WIDTH, SyntheticAgent, straight_road
 from riskmap.wire import decode_request
@@ -285,40 +286,19 @@ class PlanningRuntime:
             raise ServiceError(503, "the model is not loaded", headers=self._retry_after())
         s = self.settings
         t0 = time.perf_counter()
-        # deadline_ms tightens the real-time budget for a request; it never loosens it
-        budget_ms = s.budget_ms
-
-        def sample_count(
-            ctx: DrivingContext, req: PlanRequest, t_inference: float
-        ) -> tuple[int, list[str]]:
-            opts = req.options
-            requested = opts.num_samples
-            if not budget:
-                return requested, []
-            left_ms = budget_ms - (t_inference - t_start) * 1e3
-            samples, per = self.estimator.affordable(
-                requested, ctx.num_agents, opts.return_, left_ms, s.min_samples
-            )
-            if samples >= requested:
-                return requested, []
-            return samples, [
-                f"deadline: planned with {samples} of the {requested} requested samples to "
-                f"fit the {budget_ms:g} ms budget ({max(left_ms, 0.0):.1f} ms were left "
-                f"before planning, an estimated {per:.3f} ms per sample with "
-                f"{ctx.num_agents} agents; floor {s.min_samples})"
-            ]
-
         try:
             req = decode_request(raw, request.encoding)
             t1 = time.perf_counter()
             opts = req.options
-            if opts.deadline_ms is not None:
-                budget_ms = min(s.budget_ms, opts.deadline_ms)
+            # deadline_ms tightens the real-time budget for this request; it never loosens it
+            budget_ms = (
+                s.budget_ms if opts.deadline_ms is None else min(s.budget_ms, opts.deadline_ms)
+            )
             cycle = run_cycle(
                 req,
                 limits=self.limits,
                 infer=lambda ctx: _inferred(model.infer(ctx)),
-                sample_count=sample_count,
+                sample_count=self._sample_budget(budget_ms, t_start) if budget else None,
                 model=model.ref,
             )
         except MalformedBodyError as exc:
@@ -350,6 +330,32 @@ class PlanningRuntime:
             budget_ms=budget_ms,
             degraded=degraded,
         )
+
+    def _sample_budget(self, budget_ms: float, t_start: float) -> SampleFn:
+        """The samples a request can afford: what ``budget_ms`` leaves after the stages so far
+        (counted from ``t_start``, the request's arrival), at the estimator's rate for its agent
+        count and return level, never below ``min_samples`` nor above the request's count."""
+        s = self.settings
+
+        def sample_count(
+            ctx: DrivingContext, req: PlanRequest, t_inference: float
+        ) -> tuple[int, list[str]]:
+            opts = req.options
+            requested = opts.num_samples
+            left_ms = budget_ms - (t_inference - t_start) * 1e3
+            samples, per = self.estimator.affordable(
+                requested, ctx.num_agents, opts.return_, left_ms, s.min_samples
+            )
+            if samples >= requested:
+                return requested, []
+            return samples, [
+                f"deadline: planned with {samples} of the {requested} requested samples to "
+                f"fit the {budget_ms:g} ms budget ({max(left_ms, 0.0):.1f} ms were left "
+                f"before planning, an estimated {per:.3f} ms per sample with "
+                f"{ctx.num_agents} agents; floor {s.min_samples})"
+            ]
+
+        return sample_count
 
     def _retry_after(self) -> dict[str, str]:
         return {"Retry-After": str(self.settings.retry_after_s)}
