@@ -18,6 +18,7 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -61,6 +62,16 @@ def _json(path: str) -> dict:
     return json.loads(Path(path).read_text(encoding="utf-8"))
 
 
+def _config_with(args: argparse.Namespace, **overrides: Any) -> dict[str, Any]:
+    """The ``--config`` JSON (empty without one) with the command line's options that were
+    given (not None) on top, and ``progress`` off under ``--no-progress``."""
+    data: dict[str, Any] = _json(args.config) if args.config else {}
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    if args.no_progress:
+        data["progress"] = False
+    return data
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "cost-data":
@@ -83,13 +94,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "bc":
         from model_export.bc_vec import bc_config_from_dict, train_bc_vec
 
-        data = _json(args.config) if args.config else {}
-        for key, value in (("data_root", args.data), ("out_dir", args.out),
-                           ("epochs", args.epochs)):  # fmt: skip
-            if value is not None:
-                data[key] = value
-        if args.no_progress:
-            data["progress"] = False
+        data = _config_with(args, data_root=args.data, out_dir=args.out, epochs=args.epochs)
         summary = train_bc_vec(bc_config_from_dict(data))
         keys = ("best_val_ade", "best_val_min_ade", "best_epoch", "untrained_val_ade",
                 "wall_time_s")  # fmt: skip
@@ -98,15 +103,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "chauffeurnet":
         from model_export.chauffeurnet import chauffeurnet_config_from_dict, train_chauffeurnet
 
-        data = _json(args.config) if args.config else {}
-        for key, value in (("data_root", args.data), ("out_dir", args.out),
-                           ("epochs", args.epochs), ("max_train_windows", args.max_train_windows),
-                           ("max_val_windows", args.max_val_windows),
-                           ("threads", args.threads)):  # fmt: skip
-            if value is not None:
-                data[key] = value
-        if args.no_progress:
-            data["progress"] = False
+        data = _config_with(
+            args, data_root=args.data, out_dir=args.out, epochs=args.epochs,
+            max_train_windows=args.max_train_windows, max_val_windows=args.max_val_windows,
+            threads=args.threads,
+        )  # fmt: skip
         summary = train_chauffeurnet(chauffeurnet_config_from_dict(data))
         keys = ("best_val_ade", "best_val_min_ade", "best_epoch", "untrained_val_ade",
                 "prepare_s", "train_s", "wall_time_s")  # fmt: skip
