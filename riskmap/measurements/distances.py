@@ -259,14 +259,15 @@ def _crosses_segments(a_pt: NDArrayF64, b_pt: NDArrayF64, p: NDArrayF64, q: NDAr
 
 def _active_lines(
     ctx: DrivingContext,
-) -> list[tuple[NDArrayF64, NDArrayF64, NDArrayF64, float, int, float, float, float]]:
+) -> list[tuple[NDArrayF64, NDArrayF64, NDArrayF64, float, int, float, float, float, bool]]:
     """The red and yellow stop lines the ego approaches: (start point a (2,), unit direction u
     (2,) along the line, its normal n (2,) pointing back at an ego approaching along +x,
     length m, state code, side0: the distance of the ego's front at t = 0 before the line, m,
     >= 0, and how far the line counts beyond its start and its end, m: the ego's half width
     less ``STOP_LINE_OVERLAP_M`` at an open end, ``STOP_LINE_MARGIN`` where another stop line
-    continues the bar, :func:`_open_ends`); lines behind the front, turned more than 60 degrees
-    from facing it, of zero length, or that neither a route line nor a lane the ego is in
+    continues the bar, :func:`_open_ends`; and whether a route line or the ego's lane crosses
+    it); lines behind the front, turned more than 60 degrees from facing it or of zero length
+    are left out, and those that neither a route line nor a lane the ego is in
     crosses (extended by ``STOP_LINE_MARGIN`` at each end; the route lines by
     ``ROUTE_EXTEND_M`` beyond their ends; :func:`_route_segments`) count only within their own
     span (margins 0: the ego's front itself must cross them). The last rule keeps the stop line
@@ -276,7 +277,7 @@ def _active_lines(
     ``generated`` seed 89). The lanes the ego is in count as well as the route lines: with the
     route lines alone, an ego two lanes from its route line ran its own lane's red line
     (``random`` seed 8)."""
-    out: list[tuple[NDArrayF64, NDArrayF64, NDArrayF64, float, int, float, float, float]] = []
+    out: list[tuple[NDArrayF64, NDArrayF64, NDArrayF64, float, int, float, float, float, bool]] = []
     active = np.isin(ctx.light_states, (RED, YELLOW))
     if not active.any():
         return out
@@ -303,13 +304,13 @@ def _active_lines(
             # (no extension), so that a lane change across it on red is held at it (a straight
             # lane's red line crossed merging into the turn lane at the line, closed loop
             # ``turns`` seed 11), while a line beside the ego's path never reaches it
-            out.append((a_pt, u, nrm, length, int(state), side0, 0.0, 0.0))
+            out.append((a_pt, u, nrm, length, int(state), side0, 0.0, 0.0, False))
             continue
         others = np.delete(ctx.stop_lines, k, axis=0)
         open_lo, open_hi = _open_ends(a_pt, u, length, others, wide)
         m_lo = wide if open_lo else STOP_LINE_MARGIN
         m_hi = wide if open_hi else STOP_LINE_MARGIN
-        out.append((a_pt, u, nrm, length, int(state), side0, m_lo, m_hi))
+        out.append((a_pt, u, nrm, length, int(state), side0, m_lo, m_hi, True))
     return out
 
 
@@ -323,12 +324,14 @@ def _binds(ctx: DrivingContext, state: int, side0: float, emergency: float) -> b
 
 
 def binding_stop_lines(ctx: DrivingContext) -> list[tuple[float, bool]]:
-    """(side0 m, binds) of every red or yellow stop line ahead of the ego's front
-    (:func:`light_distance`'s rule)."""
+    """(side0 m, binds) of every red or yellow stop line ahead of the ego's front that a route
+    line or the ego's lane crosses (:func:`light_distance`'s rule; another lane's line, which
+    binds only where a sample's front crosses it, is not a stop ahead of the ego)."""
     emergency = emergency_stop_distance(ctx.ego_speed, ctx.ego_accel)
     return [
         (max(side0, 0.0), side0 < 0.0 or _binds(ctx, state, side0, emergency))
-        for _, _, _, _, state, side0, _, _ in _active_lines(ctx)
+        for _, _, _, _, state, side0, _, _, crossed in _active_lines(ctx)
+        if crossed
     ]  # a line just behind a slow ego's front holds it: at 0 m, binding
 
 
@@ -363,7 +366,7 @@ def light_distance(
     front = xy + half_len * np.stack((np.cos(yaw), np.sin(yaw)), axis=-1)  # (S, T, 2)
     v0 = ctx.ego_speed
     emergency = emergency_stop_distance(v0, ctx.ego_accel)
-    for a_pt, u, nrm, length, state, side0, m_lo, m_hi in lines:
+    for a_pt, u, nrm, length, state, side0, m_lo, m_hi, _ in lines:
         rel = front - a_pt
         delta = rel @ nrm  # (S, T) signed distance to the line
         along = rel @ u

@@ -17,6 +17,7 @@ from riskmap.measurements import (
     WEDGE_H_MAX,
     WEDGE_NH,
     WEDGE_NW,
+    binding_stop_lines,
     braking_extrapolation,
     collision_octagon,
     collision_probability,
@@ -451,6 +452,8 @@ def test_a_lane_change_across_another_lanes_red_line_is_held_at_it(
                                 np.concatenate((speed, speed)))  # fmt: skip
     assert bool(crosses[0]) is binds
     assert not bool(crosses[1])
+    # not a stop ahead of the ego (the risk heads' stop gap): only where a sample crosses it
+    assert binding_stop_lines(ctx) == []
 
 
 @pytest.mark.parametrize("past", [0.05, 0.3])
