@@ -11,9 +11,7 @@ from riskmap.sim.kinds import KINDS
 DEFAULT_URL = "http://127.0.0.1:8000"
 DRIVERS: tuple[str, ...] = ("service", "sumo", "blind", "halt")
 BLIND_SPEED = 8.0  # m/s: the "blind" driver's constant speed along the lane chain
-# the simulation step and the planning period (s), and the frames of history in a request (1.5 s):
-# the contract's
-HISTORY = MAX_HISTORY_ROWS
+HISTORY = MAX_HISTORY_ROWS  # frames of history in a request (1.5 s), the contract's
 BUFFER = 40  # frames kept per object (4 s): the path behind the front for the box rear
 HINT_FRAMES = 60  # future frames of the ego in the request's Scene: the route ahead
 HINT_MIN_SPEED = 10.0  # m/s: the hint points are spaced at least this fast (>= 60 m ahead)
