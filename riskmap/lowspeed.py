@@ -22,6 +22,12 @@ cosine of the ego's heading off the line (a quintic merge over ``D`` peaks at a 
 turns into it over the shortest reach). Without that bound a car standing two lanes from its
 route line merged over 10 m at ~50 degrees, into a queue it then stood across (closed loop,
 ``random`` seed 8).
+
+Where that path turns more sharply than the car can on the part driven (a car standing behind
+the heading of a tight turn), longer reaches (``REACH_MULTIPLES``) are tried, and for a
+standing car paths that start at a steered curvature (``START_STEER``): the first variant
+within the limit is kept, else the one that turns least. Only the samples that need them pay
+for the extra variants.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from typing import cast
 import numpy as np
 
 from riskmap.geometry.polyline import ReferenceLine
-from riskmap.types import NDArrayF64
+from riskmap.types import NDArrayF64, NDArrayInt
 
 LOW_SPEED = 3.0  # m/s: below this the lattice samples paths in the plane
 MIN_REACH_M = 10.0  # m along the line: the shortest merge of a path into its line
@@ -39,9 +45,14 @@ MERGE_RATIO = 4.0  # a path's reach is at least this times the lateral distance 
 TANGENT_SCALES = (0.6, 0.8, 1.0, 1.3)  # Hermite tangent lengths / chord length tried per path
 PATH_POINTS = 48  # points per path (curve parameter u in [0, 1])
 # a path ends this many times the distance its profile travels along the line (at least
-# MIN_REACH_M) ahead, whichever turns least sharply on the part driven: a car standing across a
-# curving line needs room to turn into it, one in the lane a short merge
-REACH_MULTIPLES = (1.0,)
+# MIN_REACH_M) ahead, the first of them whose part driven turns within the curvature limit: a
+# car in its lane takes the short merge, one standing across a curving line (mid-turn, behind
+# the line's heading) needs room to turn into it (closed loop, ``grid`` seed 29 with lag: every
+# moving path at the single multiple 1 turned at 0.35-0.8 1/m, and the car stood for 13 s)
+REACH_MULTIPLES = (1.0, 2.0, 3.0)
+# a standing car steers its wheels before it moves: its paths may start at this fraction of the
+# curvature limit, either way, where one that starts straight would turn too sharply
+START_STEER = 0.8
 
 # quintic Hermite basis, coefficients of u^0 .. u^5 for [P0, P0', P0'', P1'', P1', P1]
 _BASIS = np.array(
@@ -71,13 +82,14 @@ def _basis_at(u: NDArrayF64) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
 
 _U = np.linspace(0.0, 1.0, PATH_POINTS)
 _B0, _B1, _B2 = _basis_at(_U)
+_DU = np.diff(_U)
 
 
 def hermite_paths(
     end_xy: NDArrayF64,
     end_heading: NDArrayF64,
     end_curvature: NDArrayF64,
-    start_curvature: float,
+    start_curvature: float | NDArrayF64,
     travel: NDArrayF64 | None = None,
 ) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64]:
     """Quintic Hermite paths from the origin (heading 0) to K end poses, each with the tangent
@@ -85,29 +97,55 @@ def hermite_paths(
 
     Args:
         end_xy: (K, 2) end points, m; end_heading: (K,) rad; end_curvature: (K,) 1/m;
-        start_curvature: 1/m at the origin; travel: (K,) m of each path that will be driven
-            (the whole path when None).
+        start_curvature: 1/m at the origin, one for all paths or (K,);
+        travel: (K,) m of each path that will be driven (the whole path when None).
 
     Returns:
         xy (K, U, 2) points, heading (K, U) rad, curvature (K, U) 1/m, arc length (K, U) m from
         the start, at the ``PATH_POINTS`` curve parameters (U).
     """
-    best = None
-    for scale in TANGENT_SCALES:
-        path = _hermite(end_xy, end_heading, end_curvature, start_curvature, scale)
-        peak = _driven_peak(path[2], path[3], travel)
-        if best is None:
-            best, best_peak = list(path), peak
-            continue
-        # ties within 1e-9 1/m keep the earlier scale: on a straight path every scale's peak
-        # is rounding noise, and the noise picked the scale (whose arc-length sampling moves
-        # the points by ~1 mm), so a plan moved with the map frame moved by 1 mm
-        better = peak < best_peak - 1e-9
-        for k in range(4):
-            best[k] = np.where(better.reshape(-1, *([1] * (path[k].ndim - 1))), path[k], best[k])
-        best_peak = np.minimum(best_peak, peak)
-    assert best is not None
-    return best[0], best[1], best[2], best[3]
+    cx, cy, _ = _least_turning(end_xy, end_heading, end_curvature, start_curvature, travel)
+    return _evaluate(cx, cy)
+
+
+def _least_turning(
+    end_xy: NDArrayF64,
+    end_heading: NDArrayF64,
+    end_curvature: NDArrayF64,
+    start_curvature: float | NDArrayF64,
+    travel: NDArrayF64 | None,
+) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
+    """The control values (K, 6) per axis of :func:`hermite_paths`' choice of tangent scale,
+    and its peak |curvature| (K,) 1/m over the part travelled."""
+    n_sc, K = len(TANGENT_SCALES), len(end_xy)
+    # every scale at once: (n_sc * K,) paths, scale-major
+    cx, cy = _controls(
+        np.tile(end_xy, (n_sc, 1)),
+        np.tile(end_heading, n_sc),
+        np.tile(end_curvature, n_sc),
+        np.tile(np.broadcast_to(start_curvature, (K,)), n_sc),
+        np.repeat(np.asarray(TANGENT_SCALES, dtype=np.float64), K),
+    )
+    curvature, arc = _shape(cx, cy)
+    peaks = _driven_peak(curvature, arc, None if travel is None else np.tile(travel, n_sc))
+    # ties within 1e-9 1/m keep the earlier scale: on a straight path every scale's peak
+    # is rounding noise, and the noise picked the scale (whose arc-length sampling moves
+    # the points by ~1 mm), so a plan moved with the map frame moved by 1 mm
+    choice = _first_least(peaks.reshape(n_sc, K))
+    rows = choice * K + np.arange(K)
+    return cx[rows], cy[rows], peaks[rows]
+
+
+def _first_least(peaks: NDArrayF64, tol: float = 1e-9) -> NDArrayInt:
+    """Per column of ``peaks`` (V, K), the variant kept when the V are tried in order and a
+    later one replaces the kept one only if its peak is lower by more than ``tol``: (K,)."""
+    choice = np.zeros(peaks.shape[1], dtype=np.int64)
+    best = peaks[0].copy()
+    for v in range(1, len(peaks)):
+        better = peaks[v] < best - tol
+        choice = np.where(better, v, choice)
+        best = np.minimum(best, peaks[v])
+    return choice
 
 
 def _driven_peak(curvature: NDArrayF64, arc: NDArrayF64, travel: NDArrayF64 | None) -> NDArrayF64:
@@ -119,34 +157,52 @@ def _driven_peak(curvature: NDArrayF64, arc: NDArrayF64, travel: NDArrayF64 | No
     return cast(NDArrayF64, np.where(driven, np.abs(curvature), 0.0).max(axis=1))
 
 
-def _hermite(
+def _controls(
     end_xy: NDArrayF64,
     end_heading: NDArrayF64,
     end_curvature: NDArrayF64,
-    start_curvature: float,
-    scale: float,
-) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64]:
-    """:func:`hermite_paths` with tangents of ``scale`` times the chord."""
+    start_curvature: NDArrayF64,
+    scale: NDArrayF64,
+) -> tuple[NDArrayF64, NDArrayF64]:
+    """Control values [P0, P0', P0'', P1'', P1', P1] per axis, (K, 6) x and y, of K paths from
+    the origin (heading 0, ``start_curvature`` (K,) 1/m) to ``end_xy`` (K, 2) m with
+    ``end_heading`` (K,) rad and ``end_curvature`` (K,) 1/m, path k with tangents of
+    ``scale[k]`` times its chord."""
     chord = np.maximum(np.linalg.norm(end_xy, axis=1), 1e-3)  # (K,)
     eta = scale * chord
-    tb = np.stack((np.cos(end_heading), np.sin(end_heading)), axis=-1)  # (K, 2)
-    nb = np.stack((-tb[:, 1], tb[:, 0]), axis=-1)
-    # control vectors [P0, P0', P0'', P1'', P1', P1]: (K, 6, 2)
-    ctrl = np.zeros((len(chord), 6, 2))
-    ctrl[:, 1, 0] = eta
-    ctrl[:, 2, 1] = eta**2 * start_curvature
-    ctrl[:, 3] = (eta**2 * end_curvature)[:, None] * nb
-    ctrl[:, 4] = eta[:, None] * tb
-    ctrl[:, 5] = end_xy
-    xy = np.einsum("uj,kjc->kuc", _B0, ctrl)
-    d1 = np.einsum("uj,kjc->kuc", _B1, ctrl)
-    d2 = np.einsum("uj,kjc->kuc", _B2, ctrl)
-    speed = np.maximum(np.hypot(d1[..., 0], d1[..., 1]), 1e-9)  # |dP/du|
-    heading = np.unwrap(np.arctan2(d1[..., 1], d1[..., 0]), axis=1)
-    curvature = (d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]) / speed**3
-    du = np.diff(_U)
-    seg = 0.5 * (speed[:, 1:] + speed[:, :-1]) * du  # (K, U - 1)
-    arc = np.concatenate((np.zeros((len(chord), 1)), np.cumsum(seg, axis=1)), axis=1)
+    cos_e, sin_e = np.cos(end_heading), np.sin(end_heading)
+    k_end = eta**2 * end_curvature
+    zero = np.zeros_like(chord)
+    cx = np.stack((zero, eta, zero, -k_end * sin_e, eta * cos_e, end_xy[:, 0]), axis=1)
+    cy = np.stack((zero, zero, eta**2 * start_curvature, k_end * cos_e, eta * sin_e,
+                   end_xy[:, 1]), axis=1)  # fmt: skip
+    return cx, cy
+
+
+def _shape(cx: NDArrayF64, cy: NDArrayF64) -> tuple[NDArrayF64, NDArrayF64]:
+    """Curvature (K, U) 1/m and arc length from the start (K, U) m of the paths with control
+    values ``cx``, ``cy`` (K, 6), at the curve parameters ``_U``."""
+    d1x, d1y, d2x, d2y = cx @ _B1.T, cy @ _B1.T, cx @ _B2.T, cy @ _B2.T  # (K, U)
+    # sqrt and products, not hypot and **: 10-30x cheaper in numpy, and paths are never
+    # long enough for hypot's overflow guard to matter
+    speed = np.maximum(np.sqrt(d1x * d1x + d1y * d1y), 1e-9)  # |dP/du|
+    curvature = (d1x * d2y - d1y * d2x) / (speed * speed * speed)
+    seg = 0.5 * (speed[:, 1:] + speed[:, :-1]) * _DU  # (K, U - 1)
+    arc = np.concatenate((np.zeros((len(cx), 1)), np.cumsum(seg, axis=1)), axis=1)
+    return curvature, arc
+
+
+def _evaluate(
+    cx: NDArrayF64, cy: NDArrayF64
+) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64]:
+    """xy (K, U, 2) m, heading (K, U) rad (unwrapped), curvature (K, U) 1/m and arc length
+    (K, U) m of the paths with control values ``cx``, ``cy`` (K, 6)."""
+    curvature, arc = _shape(cx, cy)
+    xy = np.stack((cx @ _B0.T, cy @ _B0.T), axis=-1)
+    raw = np.arctan2(cy @ _B1.T, cx @ _B1.T)
+    turn = np.diff(raw, axis=1)
+    turn -= 2.0 * np.pi * np.round(turn / (2.0 * np.pi))
+    heading = np.concatenate((raw[:, :1], raw[:, :1] + np.cumsum(turn, axis=1)), axis=1)
     return xy, heading, curvature, arc
 
 
@@ -171,14 +227,24 @@ def lowspeed_states(
     offsets: NDArrayF64,
     ell: NDArrayF64,
     start_curvature: float,
+    max_curvature: float = np.inf,
+    free_start: bool = False,
 ) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64]:
     """Positions of every (offset i, longitudinal profile j) sample on one reference line.
+
+    Each sample's path is the first of the variants (reach multiple of ``REACH_MULTIPLES``,
+    then start curvature: ``start_curvature``, then, with ``free_start``, ``+-START_STEER``
+    times ``max_curvature``) whose peak |curvature| over the part driven is within
+    ``max_curvature``; where none is, the one that turns least sharply.
 
     Args:
         ref: the reference line (ego frame).
         offsets: (n_d,) lateral end offsets, m.
         ell: (n_long, T) arc length travelled by each longitudinal profile, m (0 at t = 0).
         start_curvature: the ego's current path curvature, 1/m.
+        max_curvature: the curvature a path may reach, 1/m (inf: the first variant).
+        free_start: the car stands, so its wheels may be steered before it moves: paths may
+            start at a curvature other than ``start_curvature``.
 
     Returns:
         xy (n_d * n_long, T, 2), yaw (.., T) rad, curvature (.., T) 1/m, s and d (.., T) m
@@ -195,25 +261,30 @@ def lowspeed_states(
     _, _, th0, _ = ref.interpolate(np.array([s0]))
     along = max(float(np.cos(th0[0])), 0.0)
     shortest = np.maximum(MIN_REACH_M, MERGE_RATIO * along * np.abs(off - d0))  # (K,) m
-    best: list[NDArrayF64] | None = None
-    for mult in REACH_MULTIPLES:
-        reach = np.maximum(mult * travel, shortest)  # (K,)
+    starts = [start_curvature]
+    if free_start and np.isfinite(max_curvature):
+        starts += [START_STEER * max_curvature, -START_STEER * max_curvature]
+    # the variants in order, each tried only on the samples that no earlier one kept within
+    # the limit (most take the first); those none keeps take the one that turns least
+    cx, cy = np.zeros((K, 6)), np.zeros((K, 6))
+    s_end = np.zeros(K)
+    best_peak = np.full(K, np.inf)
+    todo = np.arange(K)
+    for mult, k_start in ((m, k) for m in REACH_MULTIPLES for k in starts):
+        reach = np.maximum(mult * travel[todo], shortest[todo])  # (k,)
+        o = off[todo]
         x_r, y_r, th, kr = ref.interpolate(s0 + reach)
-        end = np.stack((x_r - off * np.sin(th), y_r + off * np.cos(th)), axis=-1)
-        end_k = kr / np.clip(1.0 - kr * off, 0.2, 5.0)
-        path = [*hermite_paths(end, th, end_k, start_curvature, travel), s0 + reach]
-        peak = _driven_peak(path[2], path[3], travel)
-        if best is None:
-            best, best_peak = path, peak
-            continue
-        better = peak < best_peak - 1e-9
-        best = [
-            np.where(better.reshape(-1, *([1] * (b.ndim - 1))), p, b)
-            for p, b in zip(path, best, strict=True)
-        ]
-        best_peak = np.where(better, peak, best_peak)
-    assert best is not None
-    pxy, ph, pk, arc, s_end = best
+        end = np.stack((x_r - o * np.sin(th), y_r + o * np.cos(th)), axis=-1)
+        end_k = kr / np.clip(1.0 - kr * o, 0.2, 5.0)
+        vx, vy, peak = _least_turning(end, th, end_k, k_start, travel[todo])
+        better = peak < best_peak[todo] - 1e-9
+        keep = todo[better]
+        cx[keep], cy[keep], s_end[keep] = vx[better], vy[better], s0 + reach[better]
+        best_peak[todo] = np.minimum(best_peak[todo], peak)
+        todo = todo[peak > max_curvature]
+        if len(todo) == 0:
+            break
+    pxy, ph, pk, arc = _evaluate(cx, cy)
     ell_k = np.broadcast_to(ell, (n_d, n_long, T)).reshape(K, T)
     xy = _along(arc, pxy, ell_k)  # (K, T, 2)
     yaw = _along(arc, ph, ell_k)

@@ -462,7 +462,8 @@ def _lowspeed_lattice(
     max_curv, max_lat = limits
     t, v0 = T_GRID, ctx.ego_speed
     ell, ell_d, ell_dd = _longitudinal(0.0, v0, a0, v_end, t_end, tp, held, run_on)
-    k0 = ctx.ego_yaw_rate / v0 if v0 > 0.5 else 0.0
+    standing = v0 <= 0.5  # no path curvature is measured; the wheels may be steered first
+    k0 = 0.0 if standing else ctx.ego_yaw_rate / v0
     R, m = len(refs), len(t)
     per = n_d * n_long
     xy, yaw, curv, ss, dd = (np.empty((R * per, m, 2)), *(np.empty((R * per, m)) for _ in range(4)))
@@ -474,7 +475,9 @@ def _lowspeed_lattice(
             offs[np.argmin(np.abs(offs - d0))] = d0
         offs_all[r] = offs
         rows = slice(r * per, (r + 1) * per)
-        xy[rows], yaw[rows], curv[rows], ss[rows], dd[rows] = lowspeed_states(ref, offs, ell, k0)
+        xy[rows], yaw[rows], curv[rows], ss[rows], dd[rows] = lowspeed_states(
+            ref, offs, ell, k0, max_curv, free_start=standing
+        )
     v = np.broadcast_to(ell_d, (R * n_d, n_long, m)).reshape(-1, m)
     a = np.broadcast_to(ell_dd, (R * n_d, n_long, m)).reshape(-1, m)
     jerk, excess = _jerk_and_excess(v, a, curv, cfg, max_curv, max_lat, moving_speed=0.01)

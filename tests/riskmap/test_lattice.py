@@ -211,3 +211,44 @@ def test_a_lane_change_from_standstill_merges_gently() -> None:
     far = np.abs(lat.d_end - ctx.routes[0].origin_frenet[1]) > 5.0
     assert far.sum() > 50 and lat.feasible[far].any()
     assert np.abs(lat.yaw[far]).max() < np.arctan(1.875 / 4.0) + 0.02
+
+
+def _standing_in_a_tight_right_turn(behind: float) -> DrivingContext:
+    """A car standing on the line of a right turn of radius 6.7 m (0.15 1/m), its heading
+    ``behind`` rad to the left of the line's there; no agents."""
+    radius = 6.7
+    approach = np.stack((np.linspace(-30.0, 0.0, 16), np.zeros(16)), axis=-1)
+    phi = np.linspace(0.0, np.pi / 2, 24)[1:]
+    arc = np.stack((radius * np.sin(phi), radius * (np.cos(phi) - 1.0)), axis=-1)
+    down = np.stack((np.full(30, radius), -radius - np.linspace(1.0, 80.0, 30)), axis=-1)
+    line = np.concatenate((approach, arc, down)).tolist()
+    x0, y0 = radius * np.sin(behind), radius * (np.cos(behind) - 1.0)
+    states = [[-0.1 * k, x0, y0, 0.0, 0.0, 0.0] for k in range(10, -1, -1)]
+    doc = {
+        "request_id": "tight-turn",
+        "ego": {"length": 4.7, "width": 1.8, "states": states},
+        "agents": [],
+        "map": {"route": [{"id": "turn", "centerline": line, "speed_limit": 13.9}]},
+    }
+    return DrivingContext.from_request(doc)
+
+
+@pytest.mark.parametrize("num_samples", [100, 400])
+def test_standing_behind_the_heading_of_a_tight_turn_leaves_moving_samples(
+    num_samples: int,
+) -> None:
+    """0.67 rad behind the line's heading in a 0.15 1/m turn (closed loop, ``grid`` seed 29
+    with lag: the car stood 13 s there once the crosswalk ahead cleared). With the shortest
+    merge alone every moving path turned at 0.35-0.8 1/m: none was within the 0.25 limit at
+    100 samples. Longer reaches, and wheels steered before the car moves, leave moving samples
+    within every limit, which start along the current heading."""
+    ctx = _standing_in_a_tight_right_turn(0.67)
+    assert abs(ctx.routes[0].origin_state[2] + 0.67) < 0.01
+    lat = sample_lattice(ctx, num_samples)
+    moving = lat.feasible & (lat.v_end > 0)
+    assert moving.sum() >= 0.1 * (lat.v_end > 0).sum()
+    cfg = LatticeConfig()
+    assert np.abs(lat.curvature[moving]).max() <= cfg.max_curvature + 1e-9
+    assert np.allclose(lat.yaw[moving, 0], 0.0, atol=1e-6)
+    # and the faster of them are through most of the turn (the exit leg heads -pi/2) in 3 s
+    assert lat.yaw[moving, -1].min() < -1.2
