@@ -22,6 +22,7 @@ from typing import cast
 import numpy as np
 import numpy.typing as npt
 
+from riskmap.geometry.polygon import box_corners, signed_distance
 from riskmap.types import NDArrayBool, NDArrayF64
 
 __all__ = [
@@ -142,6 +143,32 @@ def boxes_overlap(a: npt.ArrayLike, b: npt.ArrayLike) -> NDArrayBool:
 
     dist = np.abs(np.einsum("...kj,...j->...k", axes, B[..., :2] - A[..., :2]))
     return cast(NDArrayBool, np.all(dist < radius(A, ua, va) + radius(B, ub, vb), axis=-1))
+
+
+def box_gap(a: npt.ArrayLike, b: npt.ArrayLike) -> NDArrayF64:
+    """Gap between oriented rectangles: the least distance between their boundaries where
+    they are apart, 0 where they overlap or touch.
+
+    Args:
+        a, b: (..., 5) boxes ``[x, y, yaw, length, width]`` (m, m, rad, m, m), same frame,
+            broadcastable against each other.
+
+    Returns:
+        (...,) gap, m.
+    """
+    A, B = np.broadcast_arrays(_f64(a), _f64(b))
+    if A.shape[-1] != 5:
+        raise ValueError(f"boxes must have shape (..., 5), got {A.shape}")
+    shape = A.shape[:-1]
+    A, B = A.reshape(-1, 5), B.reshape(-1, 5)
+    ca = box_corners(A[:, :2], A[:, 2], A[:, 3], A[:, 4])  # (N, 4, 2)
+    cb = box_corners(B[:, :2], B[:, 2], B[:, 3], B[:, 4])
+    # apart, two convex polygons are nearest at a corner of one against the other's boundary
+    to_b = signed_distance(ca.reshape(-1, 2), np.repeat(cb, 4, axis=0)).reshape(-1, 4)
+    to_a = signed_distance(cb.reshape(-1, 2), np.repeat(ca, 4, axis=0)).reshape(-1, 4)
+    gap = np.minimum(to_b.min(axis=1), to_a.min(axis=1))
+    gap = np.where(boxes_overlap(A, B), 0.0, np.maximum(gap, 0.0))
+    return cast(NDArrayF64, gap.reshape(shape))
 
 
 def _horizon_steps(horizon_s: float, T: int, dt: float) -> int:

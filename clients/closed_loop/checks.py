@@ -40,7 +40,7 @@ from clients.closed_loop.config import (
 )
 from clients.closed_loop.route import edge_of, segment_crossings
 from riskmap.contract import DT
-from riskmap.metrics import boxes_overlap
+from riskmap.metrics import box_gap, boxes_overlap
 from riskmap.sim.conversion import LIGHT_LUT, RED, UNKNOWN, YELLOW
 from riskmap.sim.netmap import NetMap, SignalGroup
 from riskmap.sim.simulate import lane_lights
@@ -71,18 +71,7 @@ class _CheckMixin:
         events: list[tuple[str, str, tuple[str, ...]]] = []
         partners_before = len(r.collision_partners)
         hit = False
-        for c in ls.simulation.getCollisions():
-            if self.ego in (c.collider, c.victim):
-                other = c.victim if c.collider == self.ego else c.collider
-                pair = (c.collider, c.victim)
-                if pair not in self.pairs:
-                    self.pairs.add(pair)
-                    r.collisions_sumo += 1
-                    r.collision_events.append([round(t, 3), c.collider, c.victim, c.type])
-                    if other not in r.collision_partners:
-                        r.collision_partners.append(other)
-                hit = True
-        # box overlap against everything near
+        # the boxes of everything near (agents within BOX_CHECK_M, parked cars), map frame
         ego_box = np.array([*after[:3], *self.ego_size])
         present = tr.present()
         ego_slot = tr.slot.get(self.ego)
@@ -99,6 +88,23 @@ class _CheckMixin:
             boxes.append(ob[1][None])
             names.append(ob[0])
         all_boxes = np.concatenate(boxes)
+        for c in ls.simulation.getCollisions():
+            if self.ego in (c.collider, c.victim):
+                other = c.victim if c.collider == self.ego else c.collider
+                pair = (c.collider, c.victim)
+                if pair not in self.pairs:
+                    self.pairs.add(pair)
+                    r.collisions_sumo += 1
+                    # SUMO's lane model reports contact the boxes may not have: say how far
+                    # apart they were (None: the other is not near, or not known)
+                    gap = None
+                    if other in names:
+                        gap = round(float(box_gap(ego_box, all_boxes[names.index(other)])), 2)
+                    r.collision_events.append([round(t, 3), c.collider, c.victim, c.type, gap])
+                    if other not in r.collision_partners:
+                        r.collision_partners.append(other)
+                hit = True
+        # box overlap against everything near
         if all_boxes.shape[0]:
             over = boxes_overlap(ego_box[None], all_boxes)
             if over.any():

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from riskmap.contract import MAX_HISTORY_ROWS
@@ -37,60 +37,6 @@ FREE_AHEAD_M = 25.0  # m of route ahead of the front bumper that must be clear
 FREE_MARGIN_M = 0.5  # m beside the ego's half width: the corridor's half width
 FREE_PREDICT_S = (0.0, 1.0, 2.0, 3.0)  # s: agents at constant velocity must stay out this long
 FREE_LIGHT_M = 50.0  # m: a red or yellow stop line this close ahead explains a stop
-
-EPISODE_KEYS: tuple[str, ...] = (
-    "seed",
-    "kind",
-    "world",
-    "model",
-    "driver",
-    "estimation",
-    "ego_id",
-    "ego_type",
-    "steps",
-    "steps_planned",
-    "ran_all_steps",
-    "ego_arrived",
-    "ego_lost",
-    "collision",
-    "collisions_sumo",
-    "collision_steps_box",
-    "first_collision_s",
-    "red_light_violations",
-    "yellow_crossings",
-    "stop_lines_crossed",
-    "progress_m",
-    "progress_before_collision_m",
-    "goal_m",
-    "route_completion",
-    "route_completed",
-    "route_m",
-    "route_junctions",
-    "route_signals",
-    "route_turns",
-    "route_target",
-    "route_tier",
-    "parked_near_route",
-    "standstill_free_s",
-    "stuck_longest_s",
-    "stuck",
-    "off_route_steps",
-    "off_road_steps",
-    "mean_speed_mps",
-    "mean_abs_jerk",
-    "p95_abs_jerk",
-    "max_abs_jerk",
-    "latency_ms_p50",
-    "latency_ms_p99",
-    "server_ms_p50",
-    "request_build_ms_p50",
-    "plan_errors",
-    "move_errors",
-    "statuses",
-    "setup_s",
-    "wall_s",
-)
-"""Keys of every successful episode's metrics dict (see :class:`EpisodeResult`)."""
 
 
 class EpisodeSetupError(RuntimeError):
@@ -208,8 +154,9 @@ class EpisodeResult:
         collision_steps_box: steps at which the ego box overlapped any other box.
         first_collision_s: time of the first collision of either kind (None: none).
         collision_partners: ids of what the ego touched (either check).
-        collision_events: ``[t, collider, victim, kind]`` of each pair SUMO reported (the
-            collider is the follower in a rear-end collision).
+        collision_events: ``[t, collider, victim, kind, gap]`` of each pair SUMO reported (the
+            collider is the follower in a rear-end collision; ``gap``: m between the two boxes
+            then, 0 where they overlap, None where the other was not within ``BOX_CHECK_M``).
         red_light_violations: stop lines the ego's front crossed while its movement had red.
         yellow_crossings: the same on yellow (not a violation).
         stop_lines_crossed: signalled stop lines crossed in all.
@@ -312,6 +259,10 @@ class EpisodeResult:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+EPISODE_KEYS: tuple[str, ...] = tuple(f.name for f in fields(EpisodeResult))
+"""Keys of every successful episode's metrics dict: the fields of :class:`EpisodeResult`."""
 
 
 def episode_seeds(first: int, n: int, kind: str = "generated") -> list[int]:

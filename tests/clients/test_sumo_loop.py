@@ -189,8 +189,8 @@ def test_closed_loop_episode_through_the_service(handset_service: str, tmp_path:
     # every metric of the service episode is there and finite
     for key in sl.EPISODE_KEYS:
         value = ep[key]
-        if key == "first_collision_s" and value is None:
-            continue
+        if key in ("first_collision_s", "recording", "record_ms_p50") and value is None:
+            continue  # no collision; not recorded
         if key in ("statuses", "fallback_reasons"):
             assert all(isinstance(v, int) for v in value.values()), key
         elif isinstance(value, bool | str | dict | list):

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from riskmap.metrics import (
     PlanningMetrics,
     ade,
+    box_gap,
     boxes_overlap,
     collision_rate_at,
     collision_rates,
@@ -407,3 +408,38 @@ def test_summarize_end_to_end() -> None:
         "jerk",
     ]
     assert all(isinstance(v, float) for v in d.values())
+
+
+def test_box_gap_closed_forms_and_against_dense_boundaries() -> None:
+    """Gap 2 m end to end, 1 m side by side, 0 touching or overlapping; random pairs agree with
+    the least distance between densely sampled boundaries (and are 0 exactly where they
+    overlap)."""
+    ego = np.array([0.0, 0.0, 0.0, 4.0, 2.0])
+    others = np.array(
+        [[6.0, 0.0, 0.0, 4.0, 2.0], [0.0, 3.0, 0.0, 4.0, 2.0], [4.0, 0.0, 0.0, 4.0, 2.0],
+         [0.5, 0.5, 1.0, 4.0, 2.0]]
+    )  # fmt: skip
+    assert np.allclose(box_gap(ego, others), [2.0, 1.0, 0.0, 0.0])
+    rng = np.random.default_rng(3)
+    a = np.column_stack((rng.uniform(-6, 6, (200, 2)), rng.uniform(-np.pi, np.pi, 200),
+                         rng.uniform(1, 5, (200, 2))))  # fmt: skip
+    b = np.column_stack((rng.uniform(-6, 6, (200, 2)), rng.uniform(-np.pi, np.pi, 200),
+                         rng.uniform(1, 5, (200, 2))))  # fmt: skip
+    gap = box_gap(a, b)
+    assert gap.shape == (200,)
+    u = np.linspace(0.0, 1.0, 200, endpoint=False)
+
+    def boundary(box: np.ndarray) -> np.ndarray:
+        c, s = np.cos(box[2]), np.sin(box[2])
+        hl, hw = box[3] / 2, box[4] / 2
+        corners = np.array([[hl, -hw], [hl, hw], [-hl, hw], [-hl, -hw]])
+        pts = np.concatenate([p + u[:, None] * (q - p) for p, q in
+                              zip(corners, np.roll(corners, -1, axis=0), strict=True)])  # fmt: skip
+        return box[:2] + pts @ np.array([[c, s], [-s, c]])
+
+    over = boxes_overlap(a, b)
+    assert np.all(gap[over] == 0.0)
+    for i in np.flatnonzero(~over)[:30]:
+        pa, pb = boundary(a[i]), boundary(b[i])
+        dense = np.sqrt(((pa[:, None] - pb[None]) ** 2).sum(-1)).min()
+        assert dense - 0.05 <= gap[i] <= dense + 1e-9
