@@ -34,6 +34,8 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--chauffeurnet", default=None,
                     help="ChauffeurNet (raster) checkpoint (chauffeurnet.pt)")  # fmt: skip
     pl.add_argument("--out", default="runs/eval/planner_eval.json")
+    pl.add_argument("--figure", default=None,
+                    help="a PNG of four frames with every method's chosen trajectory")  # fmt: skip
     tb = sub.add_parser("tables", help="train the variants, evaluate, write the paper's tables")
     tb.add_argument("--config", default="model_export/configs/cost.json")
     tb.add_argument("--runs", default="runs/tables")
@@ -98,14 +100,14 @@ def _planner(args: argparse.Namespace) -> int:
         methods["chauffeurnet"] = ("chauffeurnet", args.chauffeurnet)
     if args.riskmap and Path(args.riskmap).exists():
         methods["riskmap"] = ("riskmap", args.riskmap)
-    res = evaluate_methods(args.data, args.split, methods)
+    res = evaluate_methods(args.data, args.split, methods, figure=args.figure)
     print(f"{'method':<30}" + "".join(f"{k:>14}" for k in METRIC_KEYS))
     for name, m in res.items():
         label = METHOD_LABELS.get(name, name)
         print(f"{label:<30}" + "".join(f"{m[k]:>14.4f}" for k in METRIC_KEYS))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
-    print(f"riskmap-eval: wrote {args.out}")
+    print(f"riskmap-eval: wrote {args.out}" + (f" and {args.figure}" if args.figure else ""))
     return 0
 
 

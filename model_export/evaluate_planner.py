@@ -185,14 +185,27 @@ def metrics_of(plan: dict[str, Any], data: dict[str, np.ndarray]) -> dict[str, f
 
 
 def evaluate_methods(
-    data_root: str, split: str, methods: dict[str, tuple[str, str | None]]
+    data_root: str,
+    split: str,
+    methods: dict[str, tuple[str, str | None]],
+    figure: str | None = None,
 ) -> dict[str, dict[str, float]]:
-    """``{name: metrics}`` for ``methods = {name: (kind, checkpoint)}`` on one split."""
+    """``{name: metrics}`` for ``methods = {name: (kind, checkpoint)}`` on one split; with
+    ``figure``, a PNG there of four frames spread over the split with every method's chosen
+    trajectory (:func:`model_export.frames_figure.plot_frames`)."""
     data = load_split(data_root, split)
     out = {}
+    chosen: dict[str, np.ndarray] = {}
     for name, (kind, path) in methods.items():
-        out[name] = metrics_of(plans(kind, data, path, (data_root, split)), data)
+        plan = plans(kind, data, path, (data_root, split))
+        chosen[name] = plan["xy"]
+        out[name] = metrics_of(plan, data)
         out[name]["windows"] = float(len(data["index"]))
+    if figure:
+        from model_export.frames_figure import plot_frames
+
+        title = f"{data_root} ({split}): the trajectory each method chose, ego frame at t = 0"
+        plot_frames(data, chosen, METHOD_LABELS, figure, title)
     return out
 
 
