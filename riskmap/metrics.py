@@ -61,10 +61,13 @@ def ade(
 ) -> NDArrayF64:
     """Average displacement error.
 
-    ``pred_xy``, ``true_xy``: (..., T, 2) positions in metres, same frame (broadcastable).
-    ``mask``: optional (..., T) bool, True where the step is valid; invalid steps are ignored.
-    Returns (...,) metres: the mean Euclidean distance over the (valid) steps; NaN where every
-    step is masked.
+    Args:
+        pred_xy, true_xy: (..., T, 2) positions, m, same frame (broadcastable).
+        mask: optional (..., T) bool, True where the step is valid; invalid steps are ignored.
+
+    Returns:
+        (...,) m: the mean Euclidean distance over the (valid) steps; NaN where every step is
+        masked.
     """
     p, q = _f64(pred_xy), _f64(true_xy)
     _check_xy("pred_xy", p)
@@ -81,8 +84,11 @@ def ade(
 def fde(pred_xy: npt.ArrayLike, true_xy: npt.ArrayLike) -> NDArrayF64:
     """Final displacement error.
 
-    ``pred_xy``, ``true_xy``: (..., T, 2) metres, same frame. Returns (...,) metres: the
-    Euclidean distance at the last step ``T - 1``.
+    Args:
+        pred_xy, true_xy: (..., T, 2) positions, m, same frame.
+
+    Returns:
+        (...,) m: the Euclidean distance at the last step ``T - 1``.
     """
     p, q = _f64(pred_xy), _f64(true_xy)
     _check_xy("pred_xy", p)
@@ -95,10 +101,14 @@ def fde_lat_lon(
 ) -> tuple[NDArrayF64, NDArrayF64]:
     """Final-step error split along / across the logged final heading.
 
-    ``pred_xy``, ``true_xy``: (..., T, 2) metres, same frame; ``true_final_yaw``: (...,)
-    radians CCW from +x of that frame (the logged heading at the last step).
-    Returns ``(lateral, longitudinal)``, each (...,) metres and non-negative: the absolute
-    components of ``pred[-1] - true[-1]`` perpendicular to and along that heading.
+    Args:
+        pred_xy, true_xy: (..., T, 2) positions, m, same frame.
+        true_final_yaw: (...,) rad CCW from +x of that frame (the logged heading at the last
+            step).
+
+    Returns:
+        ``(lateral, longitudinal)``, each (...,) m and non-negative: the absolute components of
+        ``pred[-1] - true[-1]`` perpendicular to and along that heading.
     """
     p, q = _f64(pred_xy), _f64(true_xy)
     _check_xy("pred_xy", p)
@@ -235,9 +245,15 @@ def collision_rate_at(
     horizon_s: float = 3.0,
     dt: float = 0.1,
 ) -> float:
-    """Fraction of the batch in [0, 1] colliding by ``horizon_s`` seconds.
+    """Fraction of the batch colliding by ``horizon_s`` seconds.
 
-    Same inputs as :func:`collision_rates`; equals ``collision_rates(...)[horizon_s].mean()``.
+    Args:
+        ego_xy, ego_yaw, ego_size, agent_xy, agent_yaw, agent_size, agent_mask: as in
+            :func:`collision_rates`.
+        horizon_s: s; dt: the step, s.
+
+    Returns:
+        the fraction in [0, 1]; equals ``collision_rates(...)[horizon_s].mean()``.
     """
     flags = collision_rates(
         ego_xy, ego_yaw, ego_size, agent_xy, agent_yaw, agent_size, agent_mask, (horizon_s,), dt
@@ -253,11 +269,17 @@ def distance_to_polylines(
 ) -> NDArrayF64:
     """Distance from each point to the nearest segment of any valid polyline.
 
-    ``points``: (B, K, 2) metres; ``polylines``: (B, R, P, 2) metres, same frame, padded;
-    ``mask``: (B, R, P) bool, True for valid points. Segments join consecutive *valid* points
-    of a polyline in order (masked points, also interior ones, are skipped); a polyline with
-    fewer than 2 valid points contributes nothing. Returns (B, K) metres; +inf where a
-    sample has no valid segment. Memory is O(B K R P).
+    Segments join consecutive *valid* points of a polyline in order (masked points, also
+    interior ones, are skipped); a polyline with fewer than 2 valid points contributes nothing.
+    Memory is O(B K R P).
+
+    Args:
+        points: (B, K, 2) m.
+        polylines: (B, R, P, 2) m, same frame, padded.
+        mask: (B, R, P) bool, True for valid points.
+
+    Returns:
+        (B, K) m; +inf where a sample has no valid segment.
     """
     pts, poly = _f64(points), _f64(polylines)
     m = np.asarray(mask, dtype=bool)
@@ -286,10 +308,16 @@ def off_route(
 ) -> NDArrayBool:
     """Off-route flag per sample.
 
-    ``traj_xy``: (B, T, 2) metres; ``route_polylines``: (B, R, P, 2) route centerlines (same
-    frame, padded); ``route_mask``: (B, R, P) bool valid points. Returns (B,) bool: True where
-    any trajectory point is farther than ``threshold_m`` metres from every route centerline
-    (see :func:`distance_to_polylines`); a sample with no valid route is off-route.
+    Args:
+        traj_xy: (B, T, 2) m.
+        route_polylines: (B, R, P, 2) route centerlines, m, same frame, padded.
+        route_mask: (B, R, P) bool, valid points.
+        threshold_m: the largest distance from every centerline that is still on the route, m.
+
+    Returns:
+        (B,) bool: True where any trajectory point is farther than ``threshold_m`` from every
+        route centerline (see :func:`distance_to_polylines`); a sample with no valid route is
+        off-route.
     """
     dist = distance_to_polylines(traj_xy, route_polylines, route_mask)  # (B, T)
     return cast(NDArrayBool, np.any(dist > threshold_m, axis=-1))
@@ -301,8 +329,12 @@ def off_route(
 def mean_abs_jerk(accel: npt.ArrayLike, dt: float = 0.1) -> NDArrayF64:
     """Mean absolute longitudinal jerk.
 
-    ``accel``: (..., T) longitudinal acceleration in m/s^2 at steps ``dt`` apart (T >= 2).
-    Returns (...,) m/s^3: the mean over time of ``|a[k+1] - a[k]| / dt``.
+    Args:
+        accel: (..., T) longitudinal acceleration, m/s^2, at steps ``dt`` apart (T >= 2).
+        dt: the step, s.
+
+    Returns:
+        (...,) m/s^3: the mean over time of ``|a[k+1] - a[k]| / dt``.
     """
     a = _f64(accel)
     if a.ndim < 1 or a.shape[-1] < 2:
@@ -313,8 +345,13 @@ def mean_abs_jerk(accel: npt.ArrayLike, dt: float = 0.1) -> NDArrayF64:
 def jerk_from_positions(xy: npt.ArrayLike, dt: float = 0.1) -> NDArrayF64:
     """Jerk magnitude from positions (for trajectories without an acceleration channel).
 
-    ``xy``: (..., T, 2) metres at steps ``dt`` apart, any fixed frame. Returns (..., T-3) m/s^3:
-    the norm of the third forward finite difference of positions divided by ``dt**3``.
+    Args:
+        xy: (..., T, 2) positions, m, at steps ``dt`` apart, any fixed frame.
+        dt: the step, s.
+
+    Returns:
+        (..., T - 3) m/s^3: the norm of the third forward finite difference of positions
+        divided by ``dt**3``.
     """
     p = _f64(xy)
     _check_xy("xy", p)

@@ -15,9 +15,16 @@ from riskmap.types import NDArrayBool, NDArrayF64
 
 
 def pad_polygons(polygons: list[NDArrayF64]) -> tuple[NDArrayF64, NDArrayBool]:
-    """Pad a list of polygons (V_i, 2) into vertices (O, V, 2) and a mask (O, V).
+    """Pad a list of polygons to one array.
 
-    Padding repeats each polygon's last vertex (zero-length edges), O may be 0.
+    Padding repeats each polygon's last vertex (zero-length edges).
+
+    Args:
+        polygons: O polygons (V_i, 2), m, one frame (O may be 0).
+
+    Returns:
+        vertices (O, V, 2) m with V the most vertices of any polygon (3 when O is 0), and a
+        mask (O, V) bool, True at each polygon's own vertices.
     """
     if not polygons:
         return np.zeros((0, 3, 2)), np.zeros((0, 3), dtype=bool)
@@ -32,12 +39,19 @@ def pad_polygons(polygons: list[NDArrayF64]) -> tuple[NDArrayF64, NDArrayBool]:
 
 
 def enclosing_polygon(points: NDArrayF64, sides: int) -> NDArrayF64:
-    """The ``sides``-gon of supporting lines around a point set: (sides, 2), counter-clockwise.
+    """The ``sides``-gon of supporting lines around a point set.
 
-    Side i lies on the supporting line of ``points`` (P, 2) with outward normal at angle
+    Side i lies on the supporting line of ``points`` with outward normal at angle
     2 pi i / sides, so the polygon contains the points' convex hull (a concave outline is filled
     in) and lies within ``w * (1 / cos(pi / sides) - 1)`` of it for a hull of width w (0.5 % at
-    32 sides). Vertex i is where sides i and i + 1 meet. Same frame and units as ``points``.
+    32 sides). Vertex i is where sides i and i + 1 meet.
+
+    Args:
+        points: (P, 2) the point set, m, any frame.
+        sides: the polygon's number of sides.
+
+    Returns:
+        (sides, 2) vertices counter-clockwise, same frame and units as ``points``.
     """
     pts = np.asarray(points, dtype=np.float64)
     theta = 2.0 * np.pi * np.arange(sides) / sides

@@ -17,7 +17,15 @@ DEDUPE_EPS = 1e-6  # m: consecutive points closer than this are duplicates
 
 
 def dedupe_points(points: NDArrayF64, eps: float = DEDUPE_EPS) -> NDArrayF64:
-    """Drop consecutive duplicate points of a polyline (P, 2) -> (P', 2)."""
+    """Drop consecutive duplicate points of a polyline.
+
+    Args:
+        points: (P, 2) polyline, m, any frame.
+        eps: points closer than this to the previous one are dropped, m.
+
+    Returns:
+        (P', 2) the polyline without its repeated points (P' <= P), same frame.
+    """
     points = np.asarray(points, dtype=np.float64)
     if len(points) < 2:
         return points
@@ -49,9 +57,15 @@ def segment_distance(
 def project_points(
     points: NDArrayF64, line: NDArrayF64
 ) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
-    """Project points (M, 2) on a polyline (P, 2).
+    """Project points on a polyline.
 
-    Returns distance (M,) m, station along the line (M,) m, segment heading (M,) rad.
+    Args:
+        points: (M, 2) points, m.
+        line: (P, 2) polyline, m, the same frame.
+
+    Returns:
+        distance (M,) m to the line, station (M,) m along it from its first point, and the
+        heading (M,) rad of the closest segment, in the points' frame.
     """
     d, u = segment_distance(points, line[:-1], line[1:])
     seg = np.argmin(d, axis=1)
@@ -63,7 +77,15 @@ def project_points(
 
 
 def slice_polyline(line: NDArrayF64, s0: float, s1: float) -> NDArrayF64:
-    """The part of polyline (P, 2) between stations s0 < s1 (m, clipped to the line), (Q, 2)."""
+    """The part of a polyline between two stations.
+
+    Args:
+        line: (P, 2) polyline, m.
+        s0, s1: stations along it, m, s0 < s1 (clipped to the line).
+
+    Returns:
+        (Q, 2) the points of the line between s0 and s1, its ends interpolated, same frame.
+    """
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
     s0, s1 = max(s0, 0.0), min(s1, s[-1])
     inner = line[(s > s0) & (s < s1)]
@@ -72,15 +94,31 @@ def slice_polyline(line: NDArrayF64, s0: float, s1: float) -> NDArrayF64:
 
 
 def join_polylines(lines: list[NDArrayF64]) -> NDArrayF64:
-    """Join polylines end to start into one (P, 2), dropping repeated joint points (< 1 cm)."""
+    """Join polylines end to start into one.
+
+    Args:
+        lines: polylines (P_i, 2), m, one frame, each starting where the previous ends.
+
+    Returns:
+        (P, 2) the joined line, repeated joint points (< 1 cm apart) dropped.
+    """
     out = np.concatenate(lines)
     keep = np.concatenate([[True], np.linalg.norm(np.diff(out, axis=0), axis=1) > 0.01])
     return cast(NDArrayF64, out[keep])
 
 
 def nearest_on_polylines(xy: NDArrayF64, lines: list[NDArrayF64]) -> tuple[NDArrayF64, NDArrayF64]:
-    """Distance (L,) m from point xy (2,) to each of L polylines (P_i, 2), and the heading (L,)
-    rad of each line's closest segment; one vectorised pass over all segments."""
+    """The nearest point of each of several polylines to one point (one vectorised pass
+    over all segments).
+
+    Args:
+        xy: (2,) the point, m.
+        lines: L polylines (P_i, 2), m, the same frame.
+
+    Returns:
+        distance (L,) m from ``xy`` to each line, and the heading (L,) rad of each line's
+        closest segment.
+    """
     a = np.concatenate([ln[:-1] for ln in lines])
     b = np.concatenate([ln[1:] for ln in lines])
     counts = np.array([len(ln) - 1 for ln in lines])
@@ -93,15 +131,27 @@ def nearest_on_polylines(xy: NDArrayF64, lines: list[NDArrayF64]) -> tuple[NDArr
 
 
 def arc_length(points: NDArrayF64) -> NDArrayF64:
-    """Cumulative arc length (P,) in metres of a polyline (P, 2), starting at 0."""
+    """Cumulative arc length of a polyline.
+
+    Args:
+        points: (P, 2) polyline, m.
+
+    Returns:
+        (P,) arc length at each point, m, starting at 0.
+    """
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
     return np.concatenate(([0.0], np.cumsum(seg)))
 
 
 def resample_polyline(points: NDArrayF64, num: int) -> NDArrayF64:
-    """Resample a polyline (P, 2) to ``num`` points equally spaced in arc length -> (num, 2).
+    """Resample a polyline to points equally spaced in arc length.
 
-    A single point (or a zero-length polyline) is repeated.
+    Args:
+        points: (P, 2) polyline, m (a single point, or a zero-length line, is repeated).
+        num: the number of points wanted.
+
+    Returns:
+        (num, 2) the resampled line, same frame.
     """
     points = np.asarray(points, dtype=np.float64)
     s = arc_length(points) if len(points) > 1 else np.zeros(1)
@@ -112,11 +162,18 @@ def resample_polyline(points: NDArrayF64, num: int) -> NDArrayF64:
 
 
 def resample_polylines(polylines: list[NDArrayF64], num: int) -> NDArrayF64:
-    """:func:`resample_polyline` for L polylines at once: (L, num, 2), metres.
+    """:func:`resample_polyline` for L polylines at once.
 
-    The polylines (P_i, 2) are padded with their last point (zero-length segments, which no
-    query falls into) and every query point finds its segment by counting arc lengths, so the
-    result equals resampling each one on its own.
+    The polylines are padded with their last point (zero-length segments, which no query falls
+    into) and every query point finds its segment by counting arc lengths, so the result equals
+    resampling each one on its own.
+
+    Args:
+        polylines: L polylines (P_i, 2), m, one frame.
+        num: points per resampled line.
+
+    Returns:
+        (L, num, 2) the resampled lines, same frame.
     """
     n = len(polylines)
     if n == 0:

@@ -15,7 +15,14 @@ from riskmap.types import NDArrayF64
 
 
 def wrap_angle(a: NDArrayF64 | float) -> NDArrayF64:
-    """Wrap angles (any shape, radians) into [-pi, pi)."""
+    """Wrap angles into [-pi, pi).
+
+    Args:
+        a: angles, rad, any shape (a float is a 0-d array).
+
+    Returns:
+        the wrapped angles, rad, the shape of ``a``.
+    """
     return (np.asarray(a, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
 
 

@@ -74,9 +74,21 @@ def cartesian_states(
     d_dd: NDArrayF64,
     yaw0: float,
 ) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64]:
-    """:func:`frenet_to_cartesian` given the reference state at the points' arc lengths
-    (x_r, y_r m, heading th rad, curvature kr 1/m); all arrays broadcast to one shape (..., m),
-    time last. Returns xy (..., m, 2), yaw, v, a, curvature (..., m)."""
+    """:func:`frenet_to_cartesian` given the reference state at the points' arc lengths.
+
+    Every array broadcasts to one shape (..., m), time last.
+
+    Args:
+        x_r, y_r: the reference points, m; th: their heading, rad; kr: their curvature, 1/m.
+        s_d, s_dd: arc-length speed (m/s) and acceleration (m/s^2) along the line.
+        d, d_d, d_dd: lateral offset (m) and its first two time derivatives.
+        yaw0: the yaw held where a point stands still before it has moved (the ego's
+            current yaw), rad.
+
+    Returns:
+        xy (..., m, 2) m, yaw (..., m) rad, v (..., m) m/s, a (..., m) m/s^2 and curvature
+        (..., m) 1/m, in the reference line's frame.
+    """
     shape = np.broadcast_shapes(th.shape, d.shape, s_d.shape, d_d.shape)
     c, sn = np.cos(th), np.sin(th)
     xy = np.stack(np.broadcast_arrays(x_r - d * sn, y_r + d * c), axis=-1)

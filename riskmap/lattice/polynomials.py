@@ -83,7 +83,15 @@ def quartic_coefficients(
 
 
 def poly_eval(coef: NDArrayF64, t: NDArrayF64) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
-    """Value, first and second derivative of polynomials coef (n, k) at times t (m,) -> (n, m)."""
+    """Value, first and second derivative of polynomials.
+
+    Args:
+        coef: (n, k) coefficients of t^0 .. t^(k-1) per polynomial.
+        t: (m,) times, s.
+
+    Returns:
+        value, first and second derivative, each (n, m).
+    """
     k = coef.shape[1]
     powers = np.arange(k)
     tp = t[None, :] ** powers[:, None]  # (k, m)
@@ -99,10 +107,15 @@ LateralBasis = tuple[NDArrayF64, NDArrayInt, NDArrayF64, NDArrayBool]
 
 
 def lateral_basis(t_end: NDArrayF64) -> LateralBasis:
-    """What :func:`lateral_profiles` needs of the end times ``t_end`` (n_long,) s, the same for
-    every line: the distinct end times (n_ends,), which of them each profile has (n_long,),
-    the powers 0..5 of min(t, end) (n_ends, 31, 6) and where t is past the end
-    (n_ends, 1, 31)."""
+    """What :func:`lateral_profiles` needs of the end times, the same for every line.
+
+    Args:
+        t_end: (n_long,) end times of the lateral motions, s.
+
+    Returns:
+        the distinct end times (n_ends,), which of them each profile has (n_long,), the powers
+        0..5 of min(t, end) (n_ends, 31, 6) and where t is past the end (n_ends, 1, 31).
+    """
     ends, which = np.unique(t_end, return_inverse=True)
     t = np.minimum(T_GRID[None, :], ends[:, None])  # (n_ends, 31)
     tp = t[..., None] ** np.arange(6)  # (n_ends, 31, 6)
@@ -143,9 +156,16 @@ def lateral_profiles(
 
 
 def lateral_lines(start: NDArrayF64, offsets: NDArrayF64, basis: LateralBasis) -> NDArrayF64:
-    """:func:`lateral_profiles` of R lines at once (the same operations, bit for bit): lateral
-    starts ``start`` (R, 3) [d0, d0_dot, d0_ddot], end offsets (R, n_d), ``basis`` of the end
-    times. Returns (3, R, n_d, n_long, 31) [d, d_dot, d_ddot]."""
+    """:func:`lateral_profiles` of R lines at once (the same operations, bit for bit).
+
+    Args:
+        start: (R, 3) lateral starts [d0, d0_dot, d0_ddot] (m, m/s, m/s^2).
+        offsets: (R, n_d) end offsets, m.
+        basis: :func:`lateral_basis` of the end times.
+
+    Returns:
+        (3, R, n_d, n_long, 31) [d, d_dot, d_ddot] on ``T_GRID``.
+    """
     ends, which, tp, held = basis
     d0, dd0, ddd0 = (start[:, i, None, None] for i in range(3))  # (R, 1, 1)
     coef = quintic_coefficients(d0, dd0, ddd0, offsets[:, None, :], ends[None, :, None])

@@ -89,21 +89,30 @@ def collision_probability(
     skip: NDArrayBool | None = None,
     box: NDArrayBool | None = None,
 ) -> NDArrayF64:
-    """P_col (S, T): probability that the ego box overlaps any agent box at t = 0.1 ... 3.0.
+    """P_col: the probability that the ego box overlaps any agent box at t = 0.1 ... 3.0.
 
     Every mode is integrated over the exact collision octagon
     (:func:`gaussian_mass_in_polygons`), gated twice: (sample, step, agent) triples farther
     apart than the two boxes' half diagonals plus ``GATE_SIGMAS`` of the widest mode are
     skipped, and so is every mode whose mean lies more than ``PRUNE_Z`` of its own standard
     deviations outside the octagon's bounding box along either ego axis (its mass there is
-    below 5e-4). Agents combine as independent: 1 - prod(1 - P_agent). Samples marked in
-    ``skip`` (S,) bool (the infeasible ones, which the planner excludes anyway) are not
-    evaluated and get 0; ``box`` (S,) bool, the samples whose bounding box pre-gates the
-    agents (default: the evaluated ones; a superset gives the same values). The gate runs over
+    below 5e-4). Agents combine as independent: 1 - prod(1 - P_agent). The gate runs over
     blocks of samples and the integration over blocks of triples (``BLOCK_ELEMENTS``,
     ``PAIR_BLOCK``), so memory stays bounded (~100 MB) even for 2500 samples among 128 agents.
     Runs the compiled kernel where :mod:`riskmap._kernels` has one (the same values), the numpy
     code otherwise.
+
+    Args:
+        ctx: the driving context (ego frame at t = 0).
+        pred: the agents' SeqMVN mixtures, ego frame.
+        lat: the S samples.
+        skip: (S,) bool, samples not evaluated (the infeasible ones, which the planner excludes
+            anyway): they get 0.
+        box: (S,) bool, the samples whose bounding box pre-gates the agents (default: the
+            evaluated ones; a superset gives the same values).
+
+    Returns:
+        (S, T) probabilities in [0, 1], T = 30 steps.
     """
     S, T = lat.yaw.shape[0], lat.yaw.shape[1] - 1
     live = np.ones(S, dtype=bool) if skip is None else ~skip

@@ -58,14 +58,22 @@ STOP_LINE_CREEP_M = 0.02
 def reference_distance(
     ctx: DrivingContext, lat: Lattice, rows: NDArrayInt | None = None
 ) -> NDArrayF64:
-    """d_ref (S, T): distance of each sample point to the closest route centreline, m.
+    """d_ref: distance of each sample point to the closest route centreline.
 
     On its own line a sample's distance is its Frenet offset |d|. For every other line the point
     is projected by Newton steps starting from the arc length it would have if the lines were
     parallel (the other line's start arc length plus the distance travelled), which is exact
-    for the usual neighbouring lanes and a local projection otherwise. ``rows`` (R,): only
-    these samples are projected onto the other lines (the others keep |d|); a sample's value
-    does not depend on which others are measured.
+    for the usual neighbouring lanes and a local projection otherwise. A sample's value does not
+    depend on which others are measured.
+
+    Args:
+        ctx: the driving context (its route lines, ego frame).
+        lat: the S samples.
+        rows: (R,) only these samples are projected onto the other lines (the others keep |d|);
+            None: all of them.
+
+    Returns:
+        (S, T) distances, m, at t = 0.1 ... 3.0 (T = 30).
     """
     best = np.abs(lat.d[:, 1:])
     if len(ctx.routes) == 1:

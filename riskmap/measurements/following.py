@@ -70,7 +70,7 @@ def braking_extrapolation(ctx: DrivingContext) -> tuple[NDArrayF64, NDArrayF64, 
 def following_violation(
     ctx: DrivingContext, pred: Prediction, lat: Lattice, skip: NDArrayBool | None = None
 ) -> NDArrayBool:
-    """(S,) samples that end the horizon too close behind an agent ahead to stop behind it.
+    """The samples that end the horizon too close behind an agent ahead to stop behind it.
 
     At the last step (t = 3 s), for every agent mode of probability >= ``FOLLOW_MODE_PROB``,
     in the frame of the sample's end pose: the mode's mean lies ahead, within the corridor (the
@@ -82,12 +82,20 @@ def following_violation(
     could not stop behind the agent if it braked hard at the end of the horizon. Agents seen
     braking are also held to where they stop if they keep braking as observed
     (:func:`braking_extrapolation`): a prediction that lets a braking lead roll on must not
-    lead the ego into it. A collision
-    that far ahead is beyond the horizon of P_col, but no later cycle can avoid it. The gap
-    needed is at least ``FOLLOW_STANDSTILL_GAP_M`` (a stop behind a standing car, or a crawl in
-    a queue, keeps that much room instead of creeping into contact). Samples that stand still
-    (their end within ``FOLLOW_STAND_M`` of the start) are never flagged, nor those in
-    ``skip``.
+    lead the ego into it. A collision that far ahead is beyond the horizon of P_col, but no
+    later cycle can avoid it. The gap needed is at least ``FOLLOW_STANDSTILL_GAP_M`` (a stop
+    behind a standing car, or a crawl in a queue, keeps that much room instead of creeping
+    into contact).
+
+    Args:
+        ctx: the driving context (ego frame).
+        pred: the agents' SeqMVN mixtures, ego frame.
+        lat: the S samples.
+        skip: (S,) bool, samples never flagged (besides those that stand still: their end
+            within ``FOLLOW_STAND_M`` of the start).
+
+    Returns:
+        (S,) bool, True where the sample ends too close.
     """
     S = lat.count
     out = np.zeros(S, dtype=bool)

@@ -46,13 +46,21 @@ def lane_change_stops(lat: Lattice) -> NDArrayBool:
 
 
 def hard_constraints(lat: Lattice, m: Measurements) -> tuple[NDArrayBool, dict[str, int]]:
-    """(S,) samples that pass, and the count excluded by each reason (a sample may have several).
+    """The samples that pass every hard constraint.
 
     Reasons: infeasible (curvature/acceleration limits), static_obstacle (a circle penetrates an
     obstacle, d_sdf < 0), red_light (crosses a binding red/yellow stop line), collision
     (P_col above ``P_COL_MAX`` at some step), lane_change_stop (a stop on a line the ego is
     not on: :func:`lane_change_stops`), following_distance (ends too close behind an agent
     ahead to stop behind it: :func:`riskmap.measurements.following_violation`).
+
+    Args:
+        lat: the S samples.
+        m: their measurements.
+
+    Returns:
+        (S,) bool, the samples that pass, and the count excluded by each reason (a sample may
+        have several).
     """
     reasons = {
         "infeasible": ~lat.feasible,
@@ -70,8 +78,16 @@ def hard_constraints(lat: Lattice, m: Measurements) -> tuple[NDArrayBool, dict[s
 
 
 def safe_but_infeasible(lat: Lattice, m: Measurements) -> NDArrayBool:
-    """(S,) samples that fail only the kinematic limits (0 < ``lat.excess`` < inf) and pass
-    every safety constraint (static obstacles, red lights, collision, following distance)."""
+    """The samples that fail only the kinematic limits.
+
+    Args:
+        lat: the S samples.
+        m: their measurements.
+
+    Returns:
+        (S,) bool, True where 0 < ``lat.excess`` < inf and every safety constraint passes
+        (static obstacles, red lights, collision, following distance).
+    """
     return cast(
         NDArrayBool,
         (lat.excess > 0.0)
