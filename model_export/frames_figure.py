@@ -8,8 +8,6 @@ demonstration, and one line per method.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from riskmap.geometry.polygon import box_corners
@@ -96,8 +94,3 @@ def plot_frames(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return ws
-
-
-def frames_note(ws: list[int], data: dict[str, Any]) -> str:
-    """One line saying which windows were drawn."""
-    return f"windows {', '.join(str(int(data['index'][w])) for w in ws)} of {len(data['index'])}"

@@ -85,13 +85,13 @@ _B0, _B1, _B2 = _basis_at(_U)
 _DU = np.diff(_U)
 
 
-def hermite_paths(
+def _least_turning(
     end_xy: NDArrayF64,
     end_heading: NDArrayF64,
     end_curvature: NDArrayF64,
     start_curvature: float | NDArrayF64,
-    travel: NDArrayF64 | None = None,
-) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64]:
+    travel: NDArrayF64 | None,
+) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
     """Quintic Hermite paths from the origin (heading 0) to K end poses, each with the tangent
     scale of ``TANGENT_SCALES`` whose peak |curvature| over the part travelled is least.
 
@@ -101,22 +101,9 @@ def hermite_paths(
         travel: (K,) m of each path that will be driven (the whole path when None).
 
     Returns:
-        xy (K, U, 2) points, heading (K, U) rad, curvature (K, U) 1/m, arc length (K, U) m from
-        the start, at the ``PATH_POINTS`` curve parameters (U).
+        the chosen paths' control values (K, 6) per axis (:func:`_evaluate` gives their
+        points), and their peak |curvature| (K,) 1/m over the part travelled.
     """
-    cx, cy, _ = _least_turning(end_xy, end_heading, end_curvature, start_curvature, travel)
-    return _evaluate(cx, cy)
-
-
-def _least_turning(
-    end_xy: NDArrayF64,
-    end_heading: NDArrayF64,
-    end_curvature: NDArrayF64,
-    start_curvature: float | NDArrayF64,
-    travel: NDArrayF64 | None,
-) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64]:
-    """The control values (K, 6) per axis of :func:`hermite_paths`' choice of tangent scale,
-    and its peak |curvature| (K,) 1/m over the part travelled."""
     n_sc, K = len(TANGENT_SCALES), len(end_xy)
     # every scale at once: (n_sc * K,) paths, scale-major
     cx, cy = _controls(
@@ -182,13 +169,19 @@ def _controls(
 def _shape(cx: NDArrayF64, cy: NDArrayF64) -> tuple[NDArrayF64, NDArrayF64]:
     """Curvature (K, U) 1/m and arc length from the start (K, U) m of the paths with control
     values ``cx``, ``cy`` (K, 6), at the curve parameters ``_U``."""
-    d1x, d1y, d2x, d2y = cx @ _B1.T, cy @ _B1.T, cx @ _B2.T, cy @ _B2.T  # (K, U)
+    return _curvature_arc(cx @ _B1.T, cy @ _B1.T, cx @ _B2.T, cy @ _B2.T)
+
+
+def _curvature_arc(
+    d1x: NDArrayF64, d1y: NDArrayF64, d2x: NDArrayF64, d2y: NDArrayF64
+) -> tuple[NDArrayF64, NDArrayF64]:
+    """:func:`_shape` from the paths' first and second derivatives in u, (K, U) each."""
     # sqrt and products, not hypot and **: 10-30x cheaper in numpy, and paths are never
     # long enough for hypot's overflow guard to matter
     speed = np.maximum(np.sqrt(d1x * d1x + d1y * d1y), 1e-9)  # |dP/du|
     curvature = (d1x * d2y - d1y * d2x) / (speed * speed * speed)
     seg = 0.5 * (speed[:, 1:] + speed[:, :-1]) * _DU  # (K, U - 1)
-    arc = np.concatenate((np.zeros((len(cx), 1)), np.cumsum(seg, axis=1)), axis=1)
+    arc = np.concatenate((np.zeros((len(d1x), 1)), np.cumsum(seg, axis=1)), axis=1)
     return curvature, arc
 
 
@@ -197,9 +190,10 @@ def _evaluate(
 ) -> tuple[NDArrayF64, NDArrayF64, NDArrayF64, NDArrayF64]:
     """xy (K, U, 2) m, heading (K, U) rad (unwrapped), curvature (K, U) 1/m and arc length
     (K, U) m of the paths with control values ``cx``, ``cy`` (K, 6)."""
-    curvature, arc = _shape(cx, cy)
+    d1x, d1y = cx @ _B1.T, cy @ _B1.T
+    curvature, arc = _curvature_arc(d1x, d1y, cx @ _B2.T, cy @ _B2.T)
     xy = np.stack((cx @ _B0.T, cy @ _B0.T), axis=-1)
-    raw = np.arctan2(cy @ _B1.T, cx @ _B1.T)
+    raw = np.arctan2(d1y, d1x)
     turn = np.diff(raw, axis=1)
     turn -= 2.0 * np.pi * np.round(turn / (2.0 * np.pi))
     heading = np.concatenate((raw[:, :1], raw[:, :1] + np.cumsum(turn, axis=1)), axis=1)
@@ -270,20 +264,26 @@ def lowspeed_states(
     s_end = np.zeros(K)
     best_peak = np.full(K, np.inf)
     todo = np.arange(K)
-    for mult, k_start in ((m, k) for m in REACH_MULTIPLES for k in starts):
-        reach = np.maximum(mult * travel[todo], shortest[todo])  # (k,)
-        o = off[todo]
-        x_r, y_r, th, kr = ref.interpolate(s0 + reach)
-        end = np.stack((x_r - o * np.sin(th), y_r + o * np.cos(th)), axis=-1)
-        end_k = kr / np.clip(1.0 - kr * o, 0.2, 5.0)
-        vx, vy, peak = _least_turning(end, th, end_k, k_start, travel[todo])
-        better = peak < best_peak[todo] - 1e-9
-        keep = todo[better]
-        cx[keep], cy[keep], s_end[keep] = vx[better], vy[better], s0 + reach[better]
-        best_peak[todo] = np.minimum(best_peak[todo], peak)
-        todo = todo[peak > max_curvature]
+    for mult in REACH_MULTIPLES:
         if len(todo) == 0:
             break
+        # the end poses at this reach, for the samples still open (the starts share them)
+        reach = np.full(K, np.nan)
+        reach[todo] = np.maximum(mult * travel[todo], shortest[todo])
+        end, th, end_k = np.zeros((K, 2)), np.zeros(K), np.zeros(K)
+        o = off[todo]
+        x_r, y_r, th[todo], kr = ref.interpolate(s0 + reach[todo])
+        end[todo] = np.stack((x_r - o * np.sin(th[todo]), y_r + o * np.cos(th[todo])), axis=-1)
+        end_k[todo] = kr / np.clip(1.0 - kr * o, 0.2, 5.0)
+        for k_start in starts:
+            if len(todo) == 0:
+                break
+            vx, vy, peak = _least_turning(end[todo], th[todo], end_k[todo], k_start, travel[todo])
+            better = peak < best_peak[todo] - 1e-9
+            keep = todo[better]
+            cx[keep], cy[keep], s_end[keep] = vx[better], vy[better], s0 + reach[keep]
+            best_peak[todo] = np.minimum(best_peak[todo], peak)
+            todo = todo[peak > max_curvature]
     pxy, ph, pk, arc = _evaluate(cx, cy)
     ell_k = np.broadcast_to(ell, (n_d, n_long, T)).reshape(K, T)
     xy = _along(arc, pxy, ell_k)  # (K, T, 2)
